@@ -1,0 +1,233 @@
+"""Benchmarks of the Rust core against the usual peers, grouped by cloud size.
+
+Usage: python benches/bench_core.py --sizes 50000,1000000 --repeats 5
+
+Clouds: points sampled on a torus surface, normalised to the unit sphere, 2 % Gaussian
+noise; R = 6N/1000 seeds (SPEC section 2). Every time is the median of --repeats runs with
+the peers run in the same process; "x ours" = peer time / our time (> 1: ours is faster).
+The machine is shared, so read ratios rather than absolute times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+import ipfn_fast
+import numpy as np
+from ipfn_fast import _core
+
+ROWS: list[tuple[str, int, str, float, float | None, str]] = []
+
+
+def timeit(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def record(
+    workload: str, n: int, name: str, seconds: float, ours: float | None, note: str = ""
+) -> None:
+    ROWS.append((workload, n, name, seconds, None if ours is None else seconds / ours, note))
+    ratio = "" if ours is None else f"{seconds / ours:8.2f}x"
+    print(
+        f"{workload:<22} {n:>9,} {name:<34} {seconds * 1e3:>10.1f} ms {ratio:>10}  {note}",
+        flush=True,
+    )
+
+
+def surface_cloud(n: int, seed: int = 0) -> np.ndarray:
+    """n points on a torus surface (area-weighted), unit sphere, 2 % Gaussian noise."""
+    import trimesh
+
+    mesh = trimesh.creation.torus(
+        major_radius=1.0, minor_radius=0.35, major_sections=128, minor_sections=64
+    )
+    rng = np.random.default_rng(seed)
+    tri = mesh.vertices[mesh.faces]
+    area = mesh.area_faces / mesh.area_faces.sum()
+    face = rng.choice(len(area), size=n, p=area)
+    u, v = rng.random((2, n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[face]
+    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    pts -= pts.mean(axis=0)
+    pts /= np.linalg.norm(pts, axis=1).max()
+    pts += rng.normal(scale=0.02, size=pts.shape)
+    return pts.astype(np.float32)
+
+
+def bandwidth() -> float:
+    """Bytes/s of a large numpy copy (read + write counted): the memory floor's unit."""
+    src = np.ones(50_000_000, np.float64)
+    dst = np.empty_like(src)
+    t = timeit(lambda: np.copyto(dst, src), 5)
+    return 2 * src.nbytes / t
+
+
+def peak_rss_delta(fn: Callable[[], object]) -> float | None:
+    """Peak-RSS growth in bytes during fn(), via /proc/self/clear_refs (Linux), else None."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset VmHWM to the current RSS
+
+        def read(key: str) -> int:
+            with open("/proc/self/status") as f:
+                for line in f:
+                    if line.startswith(key):
+                        return int(line.split()[1]) * 1024
+            raise KeyError(key)
+
+        before = read("VmRSS:")
+        fn()
+        return float(read("VmHWM:") - before)
+    except OSError:
+        return None
+
+
+def run_size(n: int, repeats: int, bw: float) -> None:
+    from pykdtree.kdtree import KDTree as PyKDTree
+    from scipy.spatial import cKDTree
+
+    pts = surface_cloud(n)
+    r = 6 * n // 1000
+    k = 1000
+    rng = np.random.default_rng(1)
+    seeds = np.sort(rng.choice(n, r, replace=False)).astype(np.int64)
+
+    # W1 patch building: build + k = 1000 sorted queries with distances.
+    t_ours = timeit(lambda: ipfn_fast.KDTree(pts).build_patches(seeds, k), repeats)
+    record("W1 patches k=1000", n, "ipfn_fast KDTree.build_patches", t_ours, None)
+    t = timeit(lambda: cKDTree(pts).query(pts[seeds], k=k, workers=-1), repeats)
+    record("W1 patches k=1000", n, "scipy cKDTree(workers=-1)", t, t_ours)
+    out_bytes = r * k * (8 + 4)
+    record(
+        "W1 patches k=1000",
+        n,
+        "floor: output bytes / bandwidth",
+        out_bytes / (bw / 2),
+        t_ours,
+        "write-only floor",
+    )
+
+    # W2 exact FPS from index 0, R samples.
+    t_ours = timeit(lambda: ipfn_fast.farthest_point_sampling(pts, r, start=0), repeats)
+    record("W2 FPS exact", n, "ipfn_fast farthest_point_sampling", t_ours, None)
+    import fpsample
+
+    h = 7 if n <= 100_000 else 9
+    t = timeit(lambda: fpsample.bucket_fps_kdline_sampling(pts, r, h, start_idx=0), repeats)
+    record("W2 FPS exact", n, f"fpsample bucket_fps_kdline(h={h})", t, t_ours)
+    t = timeit(
+        lambda: _core.farthest_point_sampling_brute(pts, r, 0), 1 if n > 100_000 else repeats
+    )
+    record(
+        "W2 FPS exact",
+        n,
+        "plain O(N*R) loop (ours, serial)",
+        t,
+        t_ours,
+        "1 run" if n > 100_000 else "",
+    )
+
+    # W3 graph kNN, k = 32, inside 300 patches of 1000 points.
+    patch_idx, _ = ipfn_fast.build_patches(pts, seeds[:300] if r >= 300 else seeds, k)
+    patches = np.ascontiguousarray(pts[patch_idx] - pts[patch_idx[:, :1]])
+    t_ours = timeit(lambda: ipfn_fast.batched_knn(patches, 32), repeats)
+    record("W3 graph kNN k=32", n, f"ipfn_fast batched_knn ({len(patches)} patches)", t_ours, None)
+    t = timeit(lambda: [PyKDTree(p).query(p, k=33) for p in patches], repeats)
+    record("W3 graph kNN k=32", n, "pykdtree per patch", t, t_ours)
+    import torch
+
+    tp = torch.from_numpy(patches)
+
+    def torch_knn():
+        with torch.no_grad():
+            return torch.cdist(tp, tp).topk(33, dim=-1, largest=False)
+
+    t = timeit(torch_knn, repeats)
+    record("W3 graph kNN k=32", n, "torch cdist + topk", t, t_ours)
+
+    # W4 stitching of R patches of 1000 into N points.
+    idx, d = ipfn_fast.build_patches(pts, seeds, k)
+    w = ipfn_fast.patch_weights(d)
+    vals = pts[idx] + np.float32(0.01)
+    t_ours = timeit(lambda: ipfn_fast.stitch(idx, w, vals, n), repeats)
+    record("W4 stitch", n, "ipfn_fast stitch", t_ours, None, f"{n / t_ours / 1e6:.1f} M points/s")
+    if n <= 100_000:
+
+        def dense():
+            # The published code: an R x N weight matrix, argmax over patches.
+            big = np.zeros((r, n), np.float32)
+            big[np.arange(r)[:, None], idx] = w
+            owner = big.argmax(axis=0)
+            col = np.argmax(idx[owner] == np.arange(n)[:, None], axis=1)
+            return vals[owner, col]
+
+        t = timeit(dense, repeats)
+        record("W4 stitch", n, "numpy dense R x N argmax", t, t_ours)
+
+    def scatter():
+        flat_idx, flat_w = idx.ravel(), w.ravel()
+        best = np.full(n, -np.inf, np.float32)
+        np.maximum.at(best, flat_idx, flat_w)
+        win = flat_w == best[flat_idx]
+        first = np.full(n, np.iinfo(np.int64).max)
+        np.minimum.at(first, flat_idx[win], np.flatnonzero(win))
+        out = np.zeros((n, 3), np.float32)
+        covered = first < np.iinfo(np.int64).max
+        out[covered] = vals.reshape(-1, 3)[first[covered]]
+        return out
+
+    t = timeit(scatter, repeats)
+    record("W4 stitch", n, "numpy maximum.at scatter", t, t_ours)
+    moved = idx.nbytes + w.nbytes + vals.nbytes + n * (3 * 4 + 8 + 8)
+    record("W4 stitch", n, "floor: bytes moved / bandwidth", moved / bw, t_ours)
+    rss = peak_rss_delta(lambda: ipfn_fast.stitch(idx, w, vals, n))
+    if rss is not None:
+        print(
+            f"{'W4 stitch':<22} {n:>9,} peak RSS delta of one stitch call: {rss / 2**20:.1f} MiB",
+            flush=True,
+        )
+
+
+def run_nearest(repeats: int) -> None:
+    from pykdtree.kdtree import KDTree as PyKDTree
+    from scipy.spatial import cKDTree
+
+    pts = surface_cloud(60_000, seed=2)
+    q = surface_cloud(50_000, seed=3)
+    t_ours = timeit(lambda: ipfn_fast.nearest(pts, q), repeats)
+    record("W5 nearest k=1", 60_000, "ipfn_fast nearest (build+query)", t_ours, None)
+    t = timeit(lambda: cKDTree(pts).query(q, k=1, workers=-1), repeats)
+    record("W5 nearest k=1", 60_000, "scipy cKDTree (build+query)", t, t_ours)
+    t = timeit(lambda: PyKDTree(pts).query(q, k=1), repeats)
+    record("W5 nearest k=1", 60_000, "pykdtree (build+query)", t, t_ours)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--sizes", default="50000,1000000", help="comma-separated cloud sizes N")
+    ap.add_argument("--repeats", type=int, default=5, help="runs per timing (median)")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    bw = bandwidth()
+    print(f"memory bandwidth (numpy copy, read+write): {bw / 1e9:.1f} GB/s", flush=True)
+    print(f"{'workload':<22} {'N':>9} {'implementation':<34} {'median':>13} {'x ours':>10}")
+    for n in sizes:
+        run_size(n, args.repeats, bw)
+    run_nearest(args.repeats)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

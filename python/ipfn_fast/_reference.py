@@ -1,0 +1,111 @@
+"""Naive, obviously-correct versions of the kernels in :mod:`ipfn_fast.ops`: test oracles.
+
+They use the same float32 expression for squared distances as the Rust core,
+``dx*dx + dy*dy + dz*dz``, and the same tie rule, ``(squared distance, index)``
+lexicographic order, so results can be compared exactly. Small sizes only: O(N*M) memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _sq_dists(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(M, N) float32 squared distances, summed in the core's order."""
+    p = np.asarray(points, dtype=np.float32)
+    q = np.asarray(queries, dtype=np.float32)
+    diff = q[:, None, :] - p[None, :, :]
+    sq = diff * diff
+    out = sq[..., 0] + sq[..., 1]
+    for c in range(2, sq.shape[-1]):
+        out = out + sq[..., c]
+    return out
+
+
+def _lex_order(d: np.ndarray) -> np.ndarray:
+    """Per row, column order by (distance, index)."""
+    cols = np.broadcast_to(np.arange(d.shape[-1]), d.shape)
+    return np.lexsort((cols, d), axis=-1)
+
+
+def knn_naive(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices (M, k) int64, sq_dists (M, k) float32)`` by a full sort."""
+    d = _sq_dists(points, queries)
+    order = _lex_order(d)[:, :k]
+    return order.astype(np.int64), np.take_along_axis(d, order, axis=1)
+
+
+def nearest_naive(points: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices (M,) int64, sq_dists (M,) float32)``; argmin takes the lowest index."""
+    d = _sq_dists(points, queries)
+    idx = d.argmin(axis=1)
+    return idx.astype(np.int64), d[np.arange(len(idx)), idx]
+
+
+def farthest_point_sampling_naive(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """The O(nN) loop: ``d = min(d, |p - p_last|^2); next = argmax(d)`` (lowest index on ties)."""
+    p = np.asarray(points, dtype=np.float32)
+    dist = np.full(len(p), np.inf, dtype=np.float32)
+    out = [start]
+    for _ in range(1, n):
+        dist = np.minimum(dist, _sq_dists(p, p[out[-1]][None])[0])
+        out.append(int(dist.argmax()))
+    return np.asarray(out, dtype=np.int64)
+
+
+def build_patches_naive(
+    points: np.ndarray, seed_indices: np.ndarray, patch_size: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sort each seed's distances by (distance, is-not-the-seed, index); keep P."""
+    p = np.asarray(points, dtype=np.float32)
+    seeds = np.asarray(seed_indices, dtype=np.int64)
+    d = _sq_dists(p, p[seeds])
+    cols = np.broadcast_to(np.arange(len(p)), d.shape)
+    not_seed = cols != seeds[:, None]
+    order = np.lexsort((cols, not_seed, d), axis=-1)[:, :patch_size]
+    return order.astype(np.int64), np.take_along_axis(d, order, axis=1)
+
+
+def patch_weights_naive(sq_dists: np.ndarray, support: float = 1.0 / 3.0) -> np.ndarray:
+    """``exp(-d^2 / (support * r)^2)`` in float64, radius-0 patches weight 1."""
+    d = np.asarray(sq_dists, dtype=np.float64)
+    r2 = d.max(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.exp(-d / (support**2 * r2))
+    w = np.where(r2 == 0, 1.0, w)
+    return w.astype(np.float32)
+
+
+def stitch_naive(
+    patch_indices: np.ndarray, weights: np.ndarray, patch_values: np.ndarray, n_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The dense R x N argmax of the published code (plus the column and coverage rules)."""
+    idx = np.asarray(patch_indices, dtype=np.int64)
+    w = np.asarray(weights, dtype=np.float32)
+    v = np.asarray(patch_values, dtype=np.float32)
+    r, p = idx.shape
+    dense = np.full((r, n_points), -np.inf, dtype=np.float64)
+    member = np.zeros((r, n_points), dtype=bool)
+    rows = np.repeat(np.arange(r), p)
+    np.maximum.at(dense, (rows, idx.ravel()), w.ravel().astype(np.float64))
+    member[rows, idx.ravel()] = True
+    dense[~member] = -np.inf
+    owner = np.where(member.any(axis=0), dense.argmax(axis=0), -1)
+    values = np.zeros((n_points, v.shape[2]), dtype=np.float32)
+    for i in np.flatnonzero(owner >= 0):
+        o = owner[i]
+        j = np.flatnonzero((idx[o] == i) & (w[o] == dense[o, i]))[0]
+        values[i] = v[o, j]
+    return values, owner.astype(np.int64)
+
+
+def batched_knn_naive(points: np.ndarray, k: int, exclude_self: bool = True) -> np.ndarray:
+    """(B, P, k) local indices by a full sort of every point's distances."""
+    x = np.asarray(points, dtype=np.float32)
+    out = []
+    for patch in x:
+        d = _sq_dists(patch, patch)
+        if exclude_self:
+            np.fill_diagonal(d, np.inf)
+        out.append(_lex_order(d)[:, :k])
+    return np.stack(out).astype(np.int64)

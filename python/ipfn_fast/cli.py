@@ -1,0 +1,267 @@
+"""Command line: ``ipfn-fast denoise | info | eval | train``.
+
+Errors the user can fix (bad or missing files, an output that exists, bad options) print
+one line on stderr and exit with status 2; nothing is written then. Outputs are written
+atomically and never onto the input file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ipfn_fast.io import PointCloudFileError, read_points, write_points
+
+__all__ = ["EXAMPLE_PATH", "main"]
+
+#: The bundled noisy example cloud (``ipfn-fast denoise --example OUT``).
+EXAMPLE_PATH = Path(__file__).with_name("data") / "example_noisy.xyz"
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def denoise(points: np.ndarray, **kwargs) -> np.ndarray:
+    """Calls :func:`ipfn_fast.denoise` (looked up at call time; tests may replace this)."""
+    import ipfn_fast
+
+    if not hasattr(ipfn_fast, "denoise"):
+        raise CliError("ipfn_fast.denoise is not available in this build")
+    return ipfn_fast.denoise(points, **kwargs)
+
+
+def _load_model(weights: str | None):
+    if weights is None:
+        return None
+    import ipfn_fast
+
+    if not Path(weights).is_file():
+        raise CliError(f"{weights}: no such weights file")
+    return ipfn_fast.load_model(weights)
+
+
+def _check_output(out: Path, source: Path | None, force: bool) -> None:
+    """Fails before any work if the output would overwrite the input or an existing file."""
+    if source is not None and (out.resolve() == source.resolve()):
+        raise CliError(f"{out}: output is the input file; choose another output path")
+    if out.exists() and not force:
+        raise CliError(f"{out}: file exists (pass --force to overwrite)")
+    if not out.parent.resolve().is_dir():
+        raise CliError(f"{out.parent}: output directory does not exist")
+
+
+def _cmd_denoise(args) -> int:
+    if args.example:
+        if len(args.paths) != 1:
+            raise CliError("with --example give exactly one path: the output file")
+        src, out = EXAMPLE_PATH, Path(args.paths[0])
+    else:
+        if len(args.paths) != 2:
+            raise CliError("denoise needs IN and OUT (or --example OUT)")
+        src, out = Path(args.paths[0]), Path(args.paths[1])
+    _check_output(out, src, args.force)
+    cloud = read_points(src)
+    # Probe the writer's extension before the (long) denoising run.
+    from ipfn_fast.io import SUPPORTED_EXTENSIONS
+
+    if out.suffix.lower() not in SUPPORTED_EXTENSIONS:
+        raise CliError(
+            f"{out}: unknown output extension {out.suffix!r}; use one of "
+            + ", ".join(SUPPORTED_EXTENSIONS)
+        )
+    model = _load_model(args.weights)
+    xyz = cloud.xyz
+    finite = np.isfinite(xyz).all(axis=1)
+    start = time.perf_counter()
+    filtered = np.asarray(
+        denoise(
+            xyz,
+            model=model,
+            patch_size=args.patch_size,
+            seed_k=args.seed_k,
+            niters=args.niters,
+            device=args.device,
+            progress=not args.no_progress,
+            nan_policy="keep",
+        ),
+        dtype=np.float64,
+    )
+    seconds = time.perf_counter() - start
+    if filtered.shape != xyz.shape:
+        raise CliError(f"denoise returned shape {filtered.shape}; expected {xyz.shape}")
+    # Holes of organized clouds stay exactly as they were, whatever the filter did.
+    filtered[~finite] = xyz[~finite]
+    write_points(out, cloud.with_xyz(filtered), force=args.force)
+    print(
+        f"denoised {int(finite.sum())} of {len(xyz)} points from {src} in {seconds:.1f} s; "
+        f"wrote {out}"
+    )
+    return 0
+
+
+def _cmd_info(args) -> int:
+    cloud = read_points(args.file)
+    xyz = cloud.xyz
+    finite = np.isfinite(xyz).all(axis=1)
+    meta = cloud.meta
+    print(f"file:       {args.file}")
+    print(f"format:     {meta.get('format')}")
+    print(f"points:     {len(cloud)}")
+    print(f"finite:     {int(finite.sum())}")
+    lo, hi = xyz[finite].min(axis=0), xyz[finite].max(axis=0)
+    print(f"bounds min: {lo[0]:.6f} {lo[1]:.6f} {lo[2]:.6f}")
+    print(f"bounds max: {hi[0]:.6f} {hi[1]:.6f} {hi[2]:.6f}")
+    print("attributes:" + ("" if cloud.attributes else " none"))
+    for name, values in cloud.attributes.items():
+        shape = "" if values.ndim == 1 else f" x{values.shape[1:]}"
+        print(f"  {name}: {values.dtype}{shape}")
+    fmt = meta.get("format")
+    if fmt == "pcd":
+        print(f"pcd:        DATA {meta['data']}, WIDTH {meta['width']} HEIGHT {meta['height']}, "
+              f"fields {' '.join(meta['fields'])}, types {' '.join(meta['types'])}, "
+              f"sizes {' '.join(map(str, meta['sizes']))}")  # fmt: skip
+    elif fmt == "las":
+        print(f"las:        version {meta['version']}, point format {meta['point_format']}, "
+              f"scales {meta['scales'].tolist()}, offsets {meta['offsets'].tolist()}, "
+              f"compressed {meta['compressed']}")  # fmt: skip
+    elif fmt == "ply":
+        encoding = "ascii" if meta["text"] else f"binary ({meta['byte_order']})"
+        print(f"ply:        {encoding}, xyz {np.dtype(meta['xyz_dtype'])}")
+        for note in meta.get("notes", []):
+            print(f"note:       {note}")
+    elif fmt in ("xyz", "npy"):
+        extra = meta.get("columns", meta.get("dtype"))
+        print(f"{fmt}:        {extra}")
+    return 0
+
+
+def _int_list(text: str, name: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"{name} must be comma-separated integers; got {text!r}") from None
+    if not values or min(values) < 1:
+        raise CliError(f"{name} must hold positive integers; got {text!r}")
+    return values
+
+
+def _cmd_eval(args) -> int:
+    from ipfn_fast.evaluate import build_methods, evaluate
+    from ipfn_fast.noise import parse_noise_spec
+
+    mesh_dir = Path(args.meshes)
+    if not mesh_dir.is_dir():
+        raise CliError(f"{mesh_dir}: no such mesh directory")
+    mesh_ext = {".obj", ".off", ".ply", ".stl"}
+    meshes = sorted(p for p in mesh_dir.iterdir() if p.suffix.lower() in mesh_ext)
+    if args.shapes:
+        wanted = [s.strip() for s in args.shapes.split(",") if s.strip()]
+        by_stem = {p.stem: p for p in meshes}
+        missing = [s for s in wanted if s not in by_stem]
+        if missing:
+            raise CliError(f"{mesh_dir}: no mesh named {', '.join(missing)}")
+        meshes = [by_stem[s] for s in wanted]
+    if not meshes:
+        raise CliError(f"{mesh_dir}: no .obj/.off/.ply/.stl meshes found")
+    resolutions = _int_list(args.resolutions, "--resolutions")
+    try:
+        noise = [parse_noise_spec(s) for s in args.noise.split(",") if s.strip()]
+    except ValueError as err:
+        raise CliError(f"--noise: {err}") from None
+    names = [m.strip() for m in args.methods.split(",") if m.strip()]
+    jet_ks = _int_list(args.jet_k, "--jet-k")
+    try:
+        methods = build_methods(names, jet_ks, args.weights)
+    except ImportError as err:
+        raise CliError(str(err)) from None
+    except ValueError as err:
+        raise CliError(f"--methods: {err}") from None
+    results = evaluate(
+        meshes,
+        resolutions,
+        noise,
+        methods,
+        seed=args.seed,
+        out_dir=args.out,
+        figures_dir=args.figures,
+        min_triangle_area=args.min_triangle_area,
+        log=None if args.quiet else (lambda line: print(line, file=sys.stderr)),
+    )
+    print(results.table())
+    if args.out:
+        print(f"wrote results.json, per_shape.csv, means.csv, table.txt to {args.out}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ipfn-fast", description="IterativePFN point-cloud denoising (fast Rust core)."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("denoise", help="denoise a point-cloud file")
+    d.add_argument("paths", nargs="+", metavar="IN OUT", help="input and output files")
+    d.add_argument("--example", action="store_true", help="use the bundled noisy example as IN")
+    d.add_argument("--niters", type=int, default=1, help="outer iterations (default 1)")
+    d.add_argument("--patch-size", type=int, default=1000, help="points per patch (default 1000)")
+    d.add_argument("--seed-k", type=int, default=6, help="patch seeds factor (default 6)")
+    d.add_argument("--device", default=None, help="torch device, e.g. cuda (default: auto)")
+    d.add_argument("--weights", default=None, help="model weights file (default: bundled)")
+    d.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    d.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    i = sub.add_parser("info", help="describe a point-cloud file")
+    i.add_argument("file")
+
+    e = sub.add_parser("eval", help="run the paper's evaluation protocol on meshes")
+    e.add_argument("--meshes", required=True, help="directory of meshes (.obj .off .ply .stl)")
+    e.add_argument("--resolutions", default="10000,50000")
+    e.add_argument("--noise", default="gaussian:0.01,gaussian:0.02,gaussian:0.025")
+    e.add_argument("--methods", default="ipfn,jet,noisy")
+    e.add_argument("--jet-k", default="24", help="comma-separated k values for jet smoothing")
+    e.add_argument("--weights", default=None, help="IterativePFN weights (default: bundled)")
+    e.add_argument("--shapes", default=None, help="comma-separated mesh names (file stems)")
+    e.add_argument("--out", default=None, help="directory for JSON and CSV results")
+    e.add_argument("--figures", default=None, help="directory for heat-map PNGs")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--min-triangle-area", type=float, default=0.0,
+                   help="P2M degenerate-triangle area (5e-3 reproduces PyTorch3D >= 0.7)")  # fmt: skip
+    e.add_argument("--quiet", action="store_true", help="no per-shape lines on stderr")
+
+    sub.add_parser("train", help="train a model (all further arguments go to ipfn_fast.train)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ipfn-fast`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "train":
+        # Forward everything untouched: the trainer owns its own options.
+        from ipfn_fast import train
+
+        return int(train.main(argv[1:]) or 0)
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse has printed its usage message
+        return int(exit_.code or 0)
+    handlers = {"denoise": _cmd_denoise, "info": _cmd_info, "eval": _cmd_eval}
+    try:
+        return handlers[args.command](args)
+    except (CliError, PointCloudFileError, FileExistsError, FileNotFoundError) as err:
+        print(f"ipfn-fast: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except ValueError as err:  # bad option values reported by the library
+        print(f"ipfn-fast: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

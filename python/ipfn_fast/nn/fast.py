@@ -1,0 +1,221 @@
+"""Inference-only IterativePFN: the same function as :class:`IterativePFN`, computed faster.
+
+Every transformation here is exact algebra (up to float rounding) on an eval-mode network:
+
+1. Eval-mode BatchNorm is an affine map per channel, folded into the preceding Linear
+   (``W' = s W``, ``b' = s (b - mean) + beta`` with ``s = gamma / sqrt(var + eps)``).
+2. The first edge Linear on ``[h_i, h_j - h_i]`` equals ``A h_i + B h_j`` with
+   ``A = W1 - W2``, ``B = W2``: two per-point products, gathered per edge. The node MLP's
+   Linear shares the input, so all three become one matmul ``h @ [A; B; W_f]^T``.
+3. ``max_j ReLU(z_j + b) = ReLU(max_j z_j + b)`` (both maps are monotone, also in floating
+   point): the bias and ReLU of the second edge layer run on the ``(N, F')`` maximum instead of
+   the ``(N, k, F')`` edges.
+4. The ``(N k, F')`` edge tensors are produced and reduced in chunks of points, so the gather,
+   the second matmul and the max over ``k`` stay in cache and the full edge tensor is never
+   materialised (``32,000 x 512`` floats = 64 MB per patch for the paper's last layer).
+
+The kNN graphs are those of :func:`ipfn_fast.nn.layers.knn_graph`, computed on the fast
+path's own features; on generic inputs they are the reference's graphs (a near-tie at the
+k-th neighbour can flip between the two paths, which rounding alone can cause).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+
+from ipfn_fast.nn.layers import DynamicEdgeConv, knn_graph
+
+__all__ = ["FastIterativePFN", "FusedEdgeConv", "fold_batch_norm"]
+
+# Bytes of edge activations handled per chunk. Measured on a 2-core AVX-512 machine
+# (benches/bench_network.py): 2-8 MB chunks run the dominant 512x512 edge matmul at the
+# full matmul rate while the gathered rows are still in L2/L3.
+DEFAULT_CHUNK_BYTES = 4 << 20
+
+GraphFn = Callable[[Tensor, int], Tensor]
+
+
+def fold_batch_norm(linear_weight: Tensor, linear_bias: Tensor | None,
+                    norm: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
+    """Fold an eval-mode BatchNorm into the Linear before it.
+
+    Args:
+        linear_weight: ``(F', F)`` weight of the Linear.
+        linear_bias: ``(F',)`` bias, or None.
+        norm: the BatchNorm1d over the ``F'`` outputs (its running statistics are used).
+
+    Returns:
+        ``(weight (F', F), bias (F',))`` with ``BN(W x + b) == weight x + bias``.
+    """
+    if norm.running_mean is None or norm.running_var is None:
+        raise ValueError("fold_batch_norm needs a BatchNorm with running statistics "
+                         "(track_running_stats=True)")
+    scale = torch.rsqrt(norm.running_var.double() + norm.eps)
+    if norm.weight is not None:
+        scale = scale * norm.weight.double()
+    shift = -norm.running_mean.double() * scale
+    if norm.bias is not None:
+        shift = shift + norm.bias.double()
+    if linear_bias is not None:
+        shift = shift + linear_bias.double() * scale
+    # float64 fold then one rounding: the fused weights are as close to exact as float32 allows.
+    weight = linear_weight.double() * scale[:, None]
+    return weight.to(linear_weight.dtype), shift.to(linear_weight.dtype)
+
+
+class FusedEdgeConv(nn.Module):
+    r"""Eval-mode :class:`~ipfn_fast.nn.layers.DynamicEdgeConv` with folded BatchNorm.
+
+    .. math::
+        h'_i = \mathrm{ReLU}(W_f h_i + b_f)
+             + \mathrm{ReLU}\big(\max_{j \in \mathcal{N}(i)}
+               W_2\,\mathrm{ReLU}(A h_i + B h_j + b_1) + b_2\big)
+
+    Args:
+        conv: the trained layer; its weights and running statistics are copied.
+        chunk_bytes: bytes of edge activations computed per chunk of points.
+
+    Shapes:
+        - input ``x``: ``(B, N, F)``; ``index``: ``(B, N, k)`` neighbours local to each patch
+        - output: ``(B, N, F')``
+    """
+
+    def __init__(self, conv: DynamicEdgeConv, chunk_bytes: int = DEFAULT_CHUNK_BYTES):
+        super().__init__()
+        self.in_channels = conv.in_channels
+        self.out_channels = conv.out_channels
+        self.k = conv.k
+        self.chunk_bytes = int(chunk_bytes)
+        with torch.no_grad():
+            w_center, w_diff = conv.edge1.weight.split(conv.in_channels, dim=1)
+            center_w, center_b = fold_batch_norm(w_center - w_diff, conv.edge1.bias, conv.edge1_norm)
+            neighbour_w, _ = fold_batch_norm(w_diff, None, conv.edge1_norm)
+            neighbour_b = torch.zeros_like(center_b)
+            node_w, node_b = fold_batch_norm(conv.node.linear.weight, conv.node.linear.bias,
+                                             conv.node.norm)
+            edge_w, edge_b = fold_batch_norm(conv.edge2.weight, conv.edge2.bias, conv.edge2_norm)
+            # One (F, 3F') matmul gives the centre term, the neighbour term and the node MLP.
+            point_w = torch.cat([center_w, neighbour_w, node_w], dim=0)
+            point_b = torch.cat([center_b, neighbour_b, node_b])
+        self.register_buffer("point_weight_t", point_w.t().contiguous())
+        self.register_buffer("point_bias", point_b.contiguous())
+        self.register_buffer("edge_weight_t", edge_w.t().contiguous())
+        self.register_buffer("edge_bias", edge_b.contiguous())
+
+    def forward(self, x: Tensor, index: Tensor) -> Tensor:
+        batch, num_points, _ = x.shape
+        k = index.shape[-1]
+        width = self.out_channels
+        per_point = torch.addmm(self.point_bias, x.reshape(-1, self.in_channels), self.point_weight_t)
+        center, neighbour, node = per_point.split(width, dim=1)
+        node = node.relu()
+        # Global row numbers of the neighbours in the flattened (B*N, F') tensors.
+        offsets = torch.arange(batch, device=x.device).mul_(num_points).view(batch, 1, 1)
+        flat_index = (index + offsets).reshape(batch * num_points, k)
+        neighbour = neighbour.contiguous()
+        center = center.contiguous()
+        rows = batch * num_points
+        edge_max = torch.empty(rows, width, dtype=x.dtype, device=x.device)
+        chunk = max(1, self.chunk_bytes // (k * width * x.element_size()))
+        if x.device.type != "cpu":
+            chunk = rows  # GPUs want big kernels; memory is bounded by the caller's batch size.
+        for start in range(0, rows, chunk):
+            stop = min(rows, start + chunk)
+            edges = neighbour.index_select(0, flat_index[start:stop].reshape(-1))
+            edges = edges.view(stop - start, k, width)
+            edges.add_(center[start:stop].unsqueeze(1)).relu_()
+            product = torch.mm(edges.view(-1, width), self.edge_weight_t)
+            torch.amax(product.view(stop - start, k, width), dim=1, out=edge_max[start:stop])
+        edge_max.add_(self.edge_bias).relu_()
+        return (node + edge_max).view(batch, num_points, width)
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.out_channels}, k={self.k}, aggr=max, fused"
+
+
+class FastIterationModule(nn.Module):
+    """Eval-mode :class:`~ipfn_fast.nn.model.IterationModule` built from fused layers.
+
+    Shapes:
+        - input: ``(B, N, 3)`` patch coordinates; output: ``(B, N, 3)`` displacements
+    """
+
+    def __init__(self, module: nn.Module, chunk_bytes: int = DEFAULT_CHUNK_BYTES):
+        super().__init__()
+        self.convs = nn.ModuleList(FusedEdgeConv(c, chunk_bytes) for c in module.convs)
+        self.last_conv = FusedEdgeConv(module.last_conv, chunk_bytes)
+        # A few small Linears: not worth rewriting. Copied so the fast model is a snapshot.
+        self.decoder = copy.deepcopy(module.decoder).requires_grad_(False)
+
+    def forward(self, x: Tensor, graph_fn: GraphFn = knn_graph,
+                first_index: Tensor | None = None) -> Tensor:
+        features = []
+        h = x
+        for layer, conv in enumerate(self.convs):
+            index = first_index if layer == 0 and first_index is not None else graph_fn(h, conv.k)
+            h = conv(h, index)
+            features.append(h)
+        concat = torch.cat(features, dim=-1)
+        embedding = self.last_conv(concat, graph_fn(features[-1], self.last_conv.k))
+        return self.decoder(embedding)
+
+
+class FastIterativePFN(nn.Module):
+    r"""Inference-only :class:`~ipfn_fast.nn.model.IterativePFN`: same outputs, less work.
+
+    Built with :meth:`from_model` (or ``model.fuse()``) from an IterativePFN whose BatchNorm
+    running statistics are final; it copies the folded weights, so later changes to the
+    source model do not show here. See the module docstring for the transformations.
+
+    Args:
+        model: the IterativePFN to convert.
+        chunk_bytes: bytes of edge activations computed at once on the CPU.
+
+    Shapes:
+        - input: ``(B, N, 3)`` noisy patches centred on their seeds (unit-sphere units)
+        - output: ``(B, N, 3)`` filtered patches (or the list of all T with ``return_all``)
+    """
+
+    def __init__(self, model: nn.Module, chunk_bytes: int = DEFAULT_CHUNK_BYTES):
+        super().__init__()
+        self.config = model.config
+        self.iteration_modules = nn.ModuleList(
+            FastIterationModule(m, chunk_bytes) for m in model.iteration_modules)
+        self.eval()
+
+    @classmethod
+    def from_model(cls, model: nn.Module, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> "FastIterativePFN":
+        if isinstance(model, FastIterativePFN):
+            return model
+        return cls(model, chunk_bytes)
+
+    @torch.inference_mode()
+    def forward(self, x: Tensor, return_all: bool = False,
+                first_index: Tensor | None = None, graph_fn: GraphFn = knn_graph):
+        """Filter patches.
+
+        Args:
+            x: ``(B, N, 3)`` patches.
+            return_all: return the list of the T intermediate patches.
+            first_index: optional ``(B, N, k)`` xyz kNN graph of ``x`` (e.g. from the Rust
+                ``batched_knn``), used by the first layer of the first module only.
+            graph_fn: ``(features (B, N, F), k) -> (B, N, k)`` graph builder.
+        """
+        if x.dim() != 3 or x.shape[-1] != 3:
+            raise ValueError(f"expected patches of shape (B, N, 3), got {tuple(x.shape)}")
+        outputs = []
+        for t, module in enumerate(self.iteration_modules):
+            x = x + module(x, graph_fn=graph_fn, first_index=first_index if t == 0 else None)
+            outputs.append(x)
+        return outputs if return_all else x
+
+    def num_parameters(self) -> int:
+        return sum(b.numel() for b in self.buffers()) + sum(p.numel() for p in self.parameters())
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return f"preset={c.preset!r}, num_modules={c.num_modules}, k={c.k}, fused"

@@ -1,0 +1,190 @@
+"""IterativePFN: T IterationModules, each an EdgeConv encoder and an MLP decoder.
+
+de Silva Edirimuni et al., "IterativePFN: True Iterative Point Cloud Filtering", CVPR 2023.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ipfn_fast.nn.layers import DynamicEdgeConv
+
+__all__ = ["ModelConfig", "IterationModule", "IterativePFN", "PRESETS", "config_from_preset"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of an :class:`IterativePFN`.
+
+    Attributes:
+        num_modules: T, the number of IterationModules (internal filtering iterations).
+        k: neighbours of every EdgeConv kNN graph (the point itself excluded).
+        encoder_widths: output sizes of the EdgeConv layers before the last one; layer l
+            takes the output of layer l-1 (layer 1 takes xyz). The last EdgeConv layer
+            takes their concatenation and builds its graph on the previous layer's output.
+        embed_dim: output size of the last EdgeConv layer (the decoder's input).
+        decoder_widths: hidden sizes of the decoder MLP (the first Linear has no bias).
+        preset: name of the preset this configuration came from, or "custom".
+    """
+
+    num_modules: int = 4
+    k: int = 32
+    encoder_widths: tuple[int, ...] = (16, 48, 144)
+    embed_dim: int = 512
+    decoder_widths: tuple[int, ...] = (256, 128)
+    preset: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.num_modules < 1:
+            raise ValueError(f"num_modules must be >= 1, got {self.num_modules}")
+        if self.k < 1:
+            raise ValueError(f"k must be >= 1, got {self.k}")
+        if not self.encoder_widths or min(self.encoder_widths) < 1:
+            raise ValueError(f"encoder_widths must be non-empty positive sizes, got {self.encoder_widths}")
+        if self.embed_dim < 1 or any(w < 1 for w in self.decoder_widths):
+            raise ValueError("embed_dim and decoder_widths must be positive")
+        # JSON round trips give lists: keep the dataclass hashable and comparable.
+        object.__setattr__(self, "encoder_widths", tuple(int(w) for w in self.encoder_widths))
+        object.__setattr__(self, "decoder_widths", tuple(int(w) for w in self.decoder_widths))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ModelConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
+        return cls(**data)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    # The paper's network: about 3.2 M parameters.
+    "paper": ModelConfig(preset="paper"),
+    # DPFN ablation: one module, 6 EdgeConv layers, about the paper's parameter count.
+    # Widths double per layer; embed_dim 592 brings it to 3,183,059 (-0.4 % of "paper").
+    "dpfn": ModelConfig(
+        num_modules=1, encoder_widths=(32, 64, 128, 256, 512), embed_dim=592,
+        decoder_widths=(256, 128), preset="dpfn",
+    ),
+    # Fast CPU preset: same structure, k = 16 and narrower layers (about 30x fewer FLOPs).
+    "lite": ModelConfig(
+        num_modules=4, k=16, encoder_widths=(16, 32, 64), embed_dim=128,
+        decoder_widths=(64, 32), preset="lite",
+    ),
+}
+
+
+def config_from_preset(name: str, **overrides) -> ModelConfig:
+    """The named preset (``"paper"``, ``"lite"``, ``"dpfn"``) with optional field overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    base = PRESETS[name].to_dict()
+    base.update(overrides)
+    if overrides:
+        base["preset"] = base.get("preset", name) if "preset" in overrides else name
+    return ModelConfig(**base)
+
+
+class IterationModule(nn.Module):
+    r"""One filtering iteration: :math:`d^{(t)} = \mathrm{Dec}(\mathrm{Enc}(x^{(t-1)}))`.
+
+    Encoder: EdgeConv layers with widths ``3 -> w_1 -> ... -> w_L``, then a last EdgeConv
+    from the concatenation ``[w_1, ..., w_L]`` to ``embed_dim`` whose graph is built on
+    ``w_L``-dim features. Decoder: ``Linear(embed_dim, h_1, bias=False) -> ReLU -> ...
+    -> Linear(h_m, 3) -> tanh``.
+
+    Args:
+        config: the :class:`ModelConfig`.
+
+    Shapes:
+        - input: ``(B, N, 3)`` patch coordinates (centred on the patch seed, unit-sphere units)
+        - output: ``(B, N, 3)`` displacement of every point
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        widths = (3, *config.encoder_widths)
+        self.convs = nn.ModuleList(
+            DynamicEdgeConv(widths[i], widths[i + 1], config.k) for i in range(len(widths) - 1)
+        )
+        self.last_conv = DynamicEdgeConv(sum(config.encoder_widths), config.embed_dim, config.k)
+        layers: list[nn.Module] = []
+        sizes = (config.embed_dim, *config.decoder_widths)
+        for i in range(len(sizes) - 1):
+            layers += [nn.Linear(sizes[i], sizes[i + 1], bias=(i > 0)), nn.ReLU()]
+        layers += [nn.Linear(sizes[-1], 3), nn.Tanh()]
+        self.decoder = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor, reference: bool = False) -> Tensor:
+        features = []
+        h = x
+        for conv in self.convs:
+            h = conv.forward_reference(h) if reference else conv(h)
+            features.append(h)
+        concat = torch.cat(features, dim=-1)
+        last = self.last_conv.forward_reference if reference else self.last_conv
+        embedding = last(concat, graph_features=features[-1])
+        return self.decoder(embedding)
+
+
+class IterativePFN(nn.Module):
+    r"""IterativePFN: :math:`x^{(t)} = x^{(t-1)} + d^{(t)}` for :math:`t = 1..T`.
+
+    Each of the T IterationModules has its own weights and filters the output of the
+    previous one; the network output is :math:`x^{(T)}`.
+
+    Args:
+        config: a :class:`ModelConfig`, or None for the paper's network.
+        **overrides: field overrides of the config (e.g. ``num_modules=8``).
+
+    Shapes:
+        - input: ``(B, N, 3)`` noisy patches, centred on their seeds
+        - output: ``(B, N, 3)`` filtered patches, or with ``return_all=True`` a list of the
+          T intermediate patches :math:`x^{(1)}, ..., x^{(T)}`
+    """
+
+    def __init__(self, config: ModelConfig | None = None, **overrides):
+        super().__init__()
+        config = config or PRESETS["paper"]
+        if overrides:
+            config = ModelConfig(**{**config.to_dict(), **overrides})
+        self.config = config
+        self.iteration_modules = nn.ModuleList(IterationModule(config) for _ in range(config.num_modules))
+
+    def reset_parameters(self) -> None:
+        for module in self.modules():
+            if module is not self and hasattr(module, "reset_parameters"):
+                module.reset_parameters()
+
+    def forward(self, x: Tensor, return_all: bool = False, reference: bool = False):
+        if x.dim() != 3 or x.shape[-1] != 3:
+            raise ValueError(f"expected patches of shape (B, N, 3), got {tuple(x.shape)}")
+        outputs = []
+        for module in self.iteration_modules:
+            x = x + module(x, reference=reference)
+            outputs.append(x)
+        return outputs if return_all else x
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def fuse(self, chunk_bytes: int | None = None):
+        """An inference-only :class:`~ipfn_fast.nn.fast.FastIterativePFN` snapshot of this
+        network (BatchNorm folded with the running statistics, split edge Linear, chunked
+        edge max). Same outputs as ``forward`` in eval mode, up to float rounding."""
+        from ipfn_fast.nn.fast import DEFAULT_CHUNK_BYTES, FastIterativePFN
+
+        return FastIterativePFN(self, chunk_bytes or DEFAULT_CHUNK_BYTES)
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return (f"preset={c.preset!r}, num_modules={c.num_modules}, k={c.k}, "
+                f"encoder={c.encoder_widths}, embed={c.embed_dim}, decoder={c.decoder_widths}, "
+                f"params={self.num_parameters():,}")
+

@@ -1,0 +1,420 @@
+"""Point-cloud denoising with IterativePFN: generalized patch stitching (SPEC section 2).
+
+The pipeline is a chain of separable steps, so that a tiler can run them on overlapping tiles
+of a huge cloud and stitch the tiles with the same argmax:
+
+1. :func:`normalize` - unit-sphere coordinates, computed in float64;
+2. :func:`plan_patches` - FPS seeds from index 0, kNN patches, extra seeds until every point
+   lies in a patch;
+3. :func:`filter_patches` - the network on batches of seed-centred patches;
+4. :func:`patch_weights_for` + :func:`stitch_patches` - Gaussian weights, argmax stitching;
+5. :meth:`Normalization.restore` - back to the input's coordinates, in float64.
+
+:func:`denoise` runs them all.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import functools
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ipfn_fast import ops
+from ipfn_fast.nn.fast import FastIterativePFN
+from ipfn_fast.nn.layers import knn_graph
+from ipfn_fast.nn.model import IterativePFN
+
+__all__ = ["denoise", "normalize", "Normalization", "PatchPlan", "plan_patches",
+           "filter_patches", "patch_weights_for", "stitch_patches", "resolve_model",
+           "default_batch_size"]
+
+PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Unit-sphere transform ``unit = (points - center) / scale``.
+
+    Attributes:
+        center: ``(3,)`` float64, the midpoint of the axis-aligned bounding box (input units).
+        scale: float, the largest distance of a point from ``center`` (input units).
+    """
+
+    center: np.ndarray
+    scale: float
+
+    def restore(self, unit_points: np.ndarray) -> np.ndarray:
+        """``(M, 3)`` unit-sphere points -> ``(M, 3)`` float64 points in input units."""
+        return np.asarray(unit_points, dtype=np.float64) * self.scale + self.center
+
+
+def normalize(points: np.ndarray) -> tuple[np.ndarray, Normalization]:
+    """Unit-sphere normalisation in float64, then one cast to float32.
+
+    Subtracting the centre in float64 first keeps large coordinates (LiDAR eastings of
+    4.9e6 m, where float32 steps are 0.5 m) exact to float32 precision of the *extent*.
+
+    Args:
+        points: ``(N, 3)`` finite float array, any units.
+
+    Returns:
+        ``(unit (N, 3) float32, Normalization)``.
+
+    Raises:
+        ValueError: all points are identical (zero extent).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    center = (pts.max(axis=0) + pts.min(axis=0)) / 2.0
+    centred = pts - center
+    scale = float(np.sqrt((centred * centred).sum(axis=1).max()))
+    if not scale > 0.0:
+        raise ValueError("points must not all be identical: the cloud has zero extent, so it "
+                         "cannot be normalised to the unit sphere")
+    return (centred / scale).astype(np.float32), Normalization(center, scale)
+
+
+@dataclass
+class PatchPlan:
+    """Patches of a (unit-sphere) cloud.
+
+    Attributes:
+        seeds: ``(R,)`` int64 seed indices (FPS seeds first, then any coverage seeds).
+        indices: ``(R, P)`` int64 member indices of every patch, the seed in column 0.
+        sq_dists: ``(R, P)`` float32 squared distance of every member to its seed.
+        num_fps_seeds: how many of the seeds came from FPS (the rest guarantee coverage).
+    """
+
+    seeds: np.ndarray
+    indices: np.ndarray
+    sq_dists: np.ndarray
+    num_fps_seeds: int
+
+    @property
+    def num_patches(self) -> int:
+        return int(self.indices.shape[0])
+
+    @property
+    def patch_size(self) -> int:
+        return int(self.indices.shape[1])
+
+
+def plan_patches(unit: np.ndarray, patch_size: int = 1000, seed_k: float = 6,
+                 num_threads: int = -1) -> PatchPlan:
+    """FPS seeds, kNN patches, and extra seeds until every point lies in some patch.
+
+    R = floor(seed_k * N / P) seeds by farthest point sampling from index 0 (at least one);
+    a cloud of at most ``patch_size`` points is one patch of all its points, seeded at 0.
+    Points that no patch reaches (isolated outliers, thin gaps) get patches of their own:
+    in rounds, FPS picks about ``seed_k * uncovered / P`` new seeds among the uncovered
+    points (at least one), until none is left. Every round covers at least its seeds, so it
+    terminates, and all choices are deterministic.
+
+    Args:
+        unit: ``(N, 3)`` float32 unit-sphere points.
+        patch_size: P, points per patch (capped at N).
+        seed_k: patch oversampling factor (6 in the paper).
+        num_threads: Rust threads, -1 = all cores.
+    """
+    n = unit.shape[0]
+    size = min(int(patch_size), n)
+    tree = ops.KDTree(unit, num_threads)
+    if size == n:
+        seeds = np.zeros(1, dtype=np.int64)
+    else:
+        num_seeds = max(1, math.floor(seed_k * n / size))
+        seeds = ops.farthest_point_sampling(unit, num_seeds, start=0, num_threads=num_threads)
+    indices, sq_dists = tree.build_patches(seeds, size)
+    num_fps = len(seeds)
+    covered = np.zeros(n, dtype=bool)
+    covered[indices.ravel()] = True
+    while not covered.all():
+        uncovered = np.flatnonzero(~covered)
+        count = min(len(uncovered), max(1, math.ceil(seed_k * len(uncovered) / size)))
+        pick = ops.farthest_point_sampling(unit[uncovered], count, start=0,
+                                           num_threads=num_threads)
+        new_seeds = uncovered[pick]
+        new_indices, new_sq = tree.build_patches(new_seeds, size)
+        covered[new_indices.ravel()] = True
+        seeds = np.concatenate([seeds, new_seeds])
+        indices = np.concatenate([indices, new_indices])
+        sq_dists = np.concatenate([sq_dists, new_sq])
+    return PatchPlan(seeds=seeds, indices=indices, sq_dists=sq_dists, num_fps_seeds=num_fps)
+
+
+def default_batch_size(device: torch.device, patch_size: int) -> int:
+    """Patches per network call: bounds memory (about 2 MB per 1000-point patch and layer on
+    the CPU's chunked path; the GPU path materialises ``(B P k, 512)`` edge tensors, about
+    0.25 GB per patch for the paper model)."""
+    scale = max(1, 1000 // max(1, patch_size))
+    return (32 if device.type == "cuda" else 8) * scale
+
+
+def _xyz_graph(features: torch.Tensor, k: int) -> torch.Tensor:
+    """kNN graph: the Rust per-patch KD-tree for CPU xyz (about 4x faster than brute force
+    plus topk), :func:`knn_graph` otherwise."""
+    if features.device.type == "cpu" and features.shape[-1] == 3 and features.dtype == torch.float32:
+        return torch.from_numpy(ops.batched_knn(features.numpy(), k))
+    return knn_graph(features, k)
+
+
+def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
+                   batch_size: int | None = None, device: torch.device | str = "cpu",
+                   progress: bool = False) -> np.ndarray:
+    """Run the network on every patch; returns filtered members in unit-sphere coordinates.
+
+    Each patch is translated so its seed is the origin, filtered, and translated back.
+    On CUDA the host keeps building and uploading the next batch while the GPU runs (kernel
+    launches are asynchronous; results stay on the device until the end); the first
+    layer's xyz graph is computed on the CPU by the Rust core, also overlapped.
+
+    Args:
+        network: an :class:`IterativePFN` or :class:`FastIterativePFN` on ``device``.
+        unit: ``(N, 3)`` float32 unit-sphere points.
+        plan: the patches (:func:`plan_patches`).
+        batch_size: patches per network call (None: :func:`default_batch_size`).
+        device: where the network runs.
+        progress: show a tqdm bar over patches.
+
+    Returns:
+        ``(R, P, 3)`` float32 filtered patch members (seed added back).
+    """
+    device = torch.device(device)
+    num_patches, size = plan.indices.shape
+    batch_size = int(batch_size or default_batch_size(device, size))
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    fast = isinstance(network, FastIterativePFN)
+    k = network.config.k
+    out = torch.empty((num_patches, size, 3), dtype=torch.float32, device=device)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_patches, unit="patch", desc="denoise")
+    try:
+        with torch.inference_mode():
+            for start in range(0, num_patches, batch_size):
+                stop = min(num_patches, start + batch_size)
+                idx = plan.indices[start:stop]
+                seeds_xyz = unit[plan.seeds[start:stop]]
+                patches = torch.from_numpy(unit[idx] - seeds_xyz[:, None, :])
+                if fast:
+                    first = torch.from_numpy(ops.batched_knn(patches.numpy(), k))
+                    graph_fn = _xyz_graph if device.type == "cpu" else knn_graph
+                    if device.type == "cuda":
+                        patches = patches.pin_memory().to(device, non_blocking=True)
+                        first = first.pin_memory().to(device, non_blocking=True)
+                    filtered = network(patches, first_index=first, graph_fn=graph_fn)
+                else:
+                    filtered = network(patches.to(device))
+                seeds_t = torch.from_numpy(seeds_xyz).to(device, non_blocking=True)
+                out[start:stop] = filtered + seeds_t[:, None, :]
+                if bar is not None:
+                    bar.update(stop - start)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out.cpu().numpy()
+
+
+def patch_weights_for(plan: PatchPlan, support: float = PAPER_SUPPORT,
+                      num_threads: int = -1) -> np.ndarray:
+    """``(R, P)`` stitching weights ``exp(-d^2 / (support * r)^2)``, r = patch radius."""
+    return ops.patch_weights(plan.sq_dists, support, num_threads=num_threads)
+
+
+def stitch_patches(plan: PatchPlan, weights: np.ndarray, values: np.ndarray, n_points: int,
+                   num_threads: int = -1) -> np.ndarray:
+    """Argmax stitching: ``(N, C)`` values, row i from the patch where i weighs most.
+
+    Raises:
+        RuntimeError: a point lies in no patch (cannot happen with :func:`plan_patches`).
+    """
+    stitched, owner = ops.stitch(plan.indices, weights, values, n_points, num_threads=num_threads)
+    if (owner < 0).any():
+        raise RuntimeError(f"{int((owner < 0).sum())} points lie in no patch; plan_patches "
+                           "should have added seeds for them")
+    return stitched
+
+
+def _model_cache_key(path: Path) -> tuple[str, float]:
+    weights = path.with_suffix(".safetensors")
+    return str(weights), weights.stat().st_mtime
+
+
+@functools.lru_cache(maxsize=4)
+def _load_fused(key: tuple[str, float]) -> FastIterativePFN:
+    from ipfn_fast.weights import load_model
+
+    return FastIterativePFN.from_model(load_model(key[0]))
+
+
+def resolve_model(model: Any = None, fast: bool = True) -> torch.nn.Module:
+    """None (shipped "default"), a name, a path, an IterativePFN or a FastIterativePFN ->
+    the network to run (fused unless ``fast=False``; the caller's model is never modified)."""
+    from ipfn_fast.weights import load_model, resolve_weights_path
+
+    if isinstance(model, FastIterativePFN):
+        return model
+    if model is None or isinstance(model, (str, os.PathLike)):
+        if not fast:
+            return load_model(model)
+        return _load_fused(_model_cache_key(resolve_weights_path(model)))
+    if isinstance(model, IterativePFN):
+        if fast:
+            return FastIterativePFN.from_model(model)
+        if model.training:
+            raise ValueError("model is in training mode (BatchNorm would use batch statistics); "
+                             "call model.eval() first or use fast=True")
+        return model
+    raise ValueError(f"model must be None, a weights name or path, or an IterativePFN, "
+                     f"got {type(model).__name__}")
+
+
+@contextlib.contextmanager
+def _torch_threads(num_threads: int):
+    """Temporarily use ``num_threads`` torch threads (-1 leaves torch's setting alone)."""
+    if num_threads is None or num_threads < 0:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(max(1, num_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
+    """Input -> (float64 copy, kind, dtype) where kind is "numpy" or "torch"."""
+    if isinstance(points, torch.Tensor):
+        if points.is_complex() or not (points.is_floating_point() or points.dtype in
+                                       (torch.int16, torch.int32, torch.int64, torch.uint8)):
+            raise ValueError(f"points must be a real tensor, got dtype {points.dtype}")
+        return points.detach().to("cpu", torch.float64).numpy(), "torch", points.dtype
+    try:
+        arr = np.asarray(points)
+    except Exception as exc:  # noqa: BLE001 - any conversion failure is a bad argument
+        raise ValueError(f"points must be an array, got {type(points).__name__}") from exc
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"points must be a real numeric array, got dtype {arr.dtype}")
+    return arr.astype(np.float64, copy=True), "numpy", arr.dtype
+
+
+def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,
+                  stitching: bool, weight_support: float, device: torch.device,
+                  batch_size: int | None, num_threads: int, progress: bool) -> np.ndarray:
+    """One external iteration on unit-sphere points: ``(N, 3)`` float32 -> ``(N, 3)``."""
+    plan = plan_patches(unit, patch_size, seed_k, num_threads)
+    values = filter_patches(network, unit, plan, batch_size, device, progress)
+    if stitching:
+        weights = patch_weights_for(plan, weight_support, num_threads)
+        return stitch_patches(plan, weights, values, unit.shape[0], num_threads)
+    union = values.reshape(-1, 3)
+    keep = ops.farthest_point_sampling(union, unit.shape[0], start=0, num_threads=num_threads)
+    return union[keep]
+
+
+def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: float = 6,
+            niters: int = 1, stitching: bool = True, device: str | torch.device | None = None,
+            batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
+            nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
+            fast: bool = True):
+    """Denoise a point cloud with IterativePFN and generalized patch stitching.
+
+    The cloud is normalised to the unit sphere (in float64), covered by
+    ``R = floor(seed_k N / P)`` FPS patches of the ``P`` nearest neighbours of each seed
+    (plus extra patches for any point no patch reaches), every patch is filtered by the
+    network centred on its seed, and each point takes its filtered position from the patch
+    where its Gaussian weight ``exp(-d^2 / (weight_support * r)^2)`` is largest
+    (d = distance to the seed, r = patch radius). The result is mapped back to the input's
+    coordinates in float64.
+
+    Args:
+        points: ``(N, 3)`` numpy array or torch tensor, any real dtype, any units.
+        model: None (the shipped "default" weights), a shipped-weights name, a path to
+            ``X.safetensors``, or an :class:`IterativePFN` (not modified).
+        patch_size: P, points per patch (1000 in the paper, 100 for Kinect scans). Clouds of
+            at most P points are one patch.
+        seed_k: patch oversampling factor (6).
+        niters: external iterations: rerun the whole pipeline on its own output.
+        stitching: False = the paper's ablation: filter all patches, then FPS-downsample the
+            union of all outputs back to N points. Row i is then *not* point i.
+        device: where the network runs; None = CUDA when available, else the CPU. Patching
+            and stitching always run on the CPU (Rust core).
+        batch_size: patches per network call (bounds memory); None = 8 on CPU, 32 on CUDA.
+        num_threads: threads for the Rust core and torch; -1 = all cores (torch unchanged).
+        progress: show a tqdm bar over patches.
+        nan_policy: "raise" (ValueError for non-finite rows) or "keep" (pass them through
+            untouched and filter only the finite rows).
+        weight_support: ``r_s / r``; 1/3 in the paper's text, 1.0 in the published code
+            (the argmax can differ near patch borders).
+        fast: run the fused inference network (exact algebra; False = the plain module).
+
+    Returns:
+        Same type (numpy / torch, same device), dtype and shape as ``points``; with
+        ``stitching=True`` row i is filtered point i. The input is never modified.
+
+    Raises:
+        ValueError: bad shapes or arguments, non-finite rows with ``nan_policy="raise"``,
+            fewer than ``k + 1`` (finite) points, or all points identical.
+    """
+    if nan_policy not in ("raise", "keep"):
+        raise ValueError(f"nan_policy must be 'raise' or 'keep', got {nan_policy!r}")
+    if isinstance(niters, bool) or not isinstance(niters, (int, np.integer)) or niters < 1:
+        raise ValueError(f"niters must be an integer >= 1, got {niters!r}")
+    if not (isinstance(seed_k, (int, float, np.integer, np.floating)) and seed_k > 0):
+        raise ValueError(f"seed_k must be a positive number, got {seed_k!r}")
+    if not (isinstance(weight_support, (int, float)) and math.isfinite(weight_support)
+            and weight_support > 0):
+        raise ValueError(f"weight_support must be a positive number, got {weight_support!r}")
+    if batch_size is not None and (not isinstance(batch_size, (int, np.integer)) or batch_size < 1):
+        raise ValueError(f"batch_size must be None or an integer >= 1, got {batch_size!r}")
+    pts64, kind, dtype = _as_numpy64(points)
+    if pts64.ndim != 2 or pts64.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts64.shape}")
+    network = resolve_model(model, fast=fast)
+    k = network.config.k
+    if not isinstance(patch_size, (int, np.integer)) or patch_size < k + 1:
+        raise ValueError(f"patch_size must be an integer >= k + 1 = {k + 1} (the model's graphs "
+                         f"use k = {k} neighbours), got {patch_size!r}")
+    finite = np.isfinite(pts64).all(axis=1)
+    num_bad = int((~finite).sum())
+    if num_bad and nan_policy == "raise":
+        raise ValueError(f"points has {num_bad} rows with NaN or Inf; clean them or pass "
+                         f"nan_policy='keep' to pass them through unfiltered")
+    work = pts64[finite] if num_bad else pts64
+    if work.shape[0] < k + 1:
+        raise ValueError(f"points must have at least k + 1 = {k + 1} finite points for the "
+                         f"model's {k}-neighbour graphs, got {work.shape[0]}")
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(device)
+    if not isinstance(network, FastIterativePFN) and network is model:
+        # Never move the caller's module: copy it when it lives elsewhere.
+        if any(p.device != device for p in network.parameters()):
+            network = copy.deepcopy(network)
+    network = network.to(device)
+
+    with _torch_threads(num_threads):
+        for _ in range(int(niters)):
+            unit, norm = normalize(work)
+            filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
+                                     stitching=stitching, weight_support=float(weight_support),
+                                     device=device, batch_size=batch_size,
+                                     num_threads=num_threads, progress=progress)
+            work = norm.restore(filtered)
+
+    result = pts64.copy()
+    result[finite] = work
+    if kind == "torch":
+        return torch.from_numpy(result).to(device=points.device, dtype=dtype)
+    return result.astype(dtype, copy=False)

@@ -1,0 +1,218 @@
+//! Bindings of the point-cloud kernels: KD-tree, kNN, FPS, patches, weights, stitching.
+use ipfn_core::kdtree::KdTree;
+use ipfn_core::stitch as stitching;
+use ipfn_core::{fps, knn, weights};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadonlyArray3, PyUntypedArrayMethods,
+};
+use pyo3::prelude::*;
+
+use crate::convert::{flat, points3, to_py};
+
+type Idx2<'py> = Bound<'py, PyArray2<i64>>;
+type Dist2<'py> = Bound<'py, PyArray2<f32>>;
+type Idx1<'py> = Bound<'py, PyArray1<i64>>;
+type Dist1<'py> = Bound<'py, PyArray1<f32>>;
+
+fn matrix<'py, T: numpy::Element>(
+    py: Python<'py>,
+    v: Vec<T>,
+    rows: usize,
+    cols: usize,
+) -> PyResult<Bound<'py, PyArray2<T>>> {
+    v.into_pyarray(py).reshape([rows, cols])
+}
+
+/// A static KD-tree over `(N, 3)` float32 points, built once and queried many times.
+#[pyclass(frozen, module = "ipfn_fast._core", name = "KDTree")]
+pub struct PyKdTree {
+    tree: KdTree,
+}
+
+#[pymethods]
+impl PyKdTree {
+    #[new]
+    #[pyo3(signature = (points, num_threads=-1))]
+    fn new(py: Python<'_>, points: PyReadonlyArray2<'_, f32>, num_threads: i64) -> PyResult<Self> {
+        let pts = points3("points", &points)?;
+        let tree = py
+            .detach(|| knn::build_tree(pts, num_threads))
+            .map_err(to_py)?;
+        Ok(PyKdTree { tree })
+    }
+
+    /// query(queries (M, 3) float32, k, num_threads=-1) -> (indices (M, k) int64, sq_dists (M, k) float32)
+    #[pyo3(signature = (queries, k, num_threads=-1))]
+    fn query<'py>(
+        &self,
+        py: Python<'py>,
+        queries: PyReadonlyArray2<'_, f32>,
+        k: usize,
+        num_threads: i64,
+    ) -> PyResult<(Idx2<'py>, Dist2<'py>)> {
+        let q = points3("queries", &queries)?;
+        let (i, d) = py
+            .detach(|| knn::knn(&self.tree, q, k, num_threads))
+            .map_err(to_py)?;
+        Ok((matrix(py, i, q.len(), k)?, matrix(py, d, q.len(), k)?))
+    }
+
+    /// nearest(queries (M, 3) float32, num_threads=-1) -> (indices (M,) int64, sq_dists (M,) float32)
+    #[pyo3(signature = (queries, num_threads=-1))]
+    fn nearest<'py>(
+        &self,
+        py: Python<'py>,
+        queries: PyReadonlyArray2<'_, f32>,
+        num_threads: i64,
+    ) -> PyResult<(Idx1<'py>, Dist1<'py>)> {
+        let q = points3("queries", &queries)?;
+        let (i, d) = py
+            .detach(|| knn::nearest(&self.tree, q, num_threads))
+            .map_err(to_py)?;
+        Ok((i.into_pyarray(py), d.into_pyarray(py)))
+    }
+
+    /// build_patches(points (N, 3) float32 — the tree's points, seed_indices (R,) int64,
+    /// patch_size, num_threads=-1) -> (patch_indices (R, P) int64, sq_dists (R, P) float32)
+    #[pyo3(signature = (points, seed_indices, patch_size, num_threads=-1))]
+    fn build_patches<'py>(
+        &self,
+        py: Python<'py>,
+        points: PyReadonlyArray2<'_, f32>,
+        seed_indices: PyReadonlyArray1<'_, i64>,
+        patch_size: usize,
+        num_threads: i64,
+    ) -> PyResult<(Idx2<'py>, Dist2<'py>)> {
+        let pts = points3("points", &points)?;
+        let seeds = flat("seed_indices", &seed_indices)?;
+        let (i, d) = py
+            .detach(|| knn::build_patches(&self.tree, pts, seeds, patch_size, num_threads))
+            .map_err(to_py)?;
+        Ok((
+            matrix(py, i, seeds.len(), patch_size)?,
+            matrix(py, d, seeds.len(), patch_size)?,
+        ))
+    }
+
+    /// Number of points in the tree.
+    fn __len__(&self) -> usize {
+        self.tree.len()
+    }
+}
+
+/// farthest_point_sampling(points (N, 3) float32, n, start=0, num_threads=-1) -> (n,) int64
+#[pyfunction]
+#[pyo3(signature = (points, n, start=0, num_threads=-1))]
+fn farthest_point_sampling<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'_, f32>,
+    n: usize,
+    start: usize,
+    num_threads: i64,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let pts = points3("points", &points)?;
+    let out = py
+        .detach(|| fps::farthest_point_sampling(pts, n, start, num_threads))
+        .map_err(to_py)?;
+    Ok(out.into_pyarray(py))
+}
+
+/// farthest_point_sampling_brute(points (N, 3) float32, n, start=0) -> (n,) int64: the
+/// serial O(nN) loop, for benchmarks.
+#[pyfunction]
+#[pyo3(signature = (points, n, start=0))]
+fn farthest_point_sampling_brute<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'_, f32>,
+    n: usize,
+    start: usize,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let pts = points3("points", &points)?;
+    ipfn_core::validate::check_points("points", pts).map_err(to_py)?;
+    ipfn_core::validate::check_count("n", n, pts.len(), "points").map_err(to_py)?;
+    ipfn_core::validate::check_indices("start", &[start as i64], pts.len()).map_err(to_py)?;
+    let out = py.detach(|| fps::fps_brute(pts, n, start));
+    Ok(out.into_pyarray(py))
+}
+
+/// patch_weights(sq_dists (R, P) float32, support, num_threads=-1) -> (R, P) float32
+#[pyfunction]
+#[pyo3(signature = (sq_dists, support, num_threads=-1))]
+fn patch_weights<'py>(
+    py: Python<'py>,
+    sq_dists: PyReadonlyArray2<'_, f32>,
+    support: f32,
+    num_threads: i64,
+) -> PyResult<Dist2<'py>> {
+    let (r, p) = (sq_dists.shape()[0], sq_dists.shape()[1]);
+    let d = flat("sq_dists", &sq_dists)?;
+    let w = py
+        .detach(|| weights::patch_weights(d, p, support, num_threads))
+        .map_err(to_py)?;
+    matrix(py, w, r, p)
+}
+
+/// stitch(patch_indices (R, P) int64, weights (R, P) float32, patch_values (R, P, C) float32,
+/// n_points, num_threads=-1) -> (values (N, C) float32, owner (N,) int64)
+#[pyfunction]
+#[pyo3(signature = (patch_indices, weights, patch_values, n_points, num_threads=-1))]
+fn stitch<'py>(
+    py: Python<'py>,
+    patch_indices: PyReadonlyArray2<'_, i64>,
+    weights: PyReadonlyArray2<'_, f32>,
+    patch_values: PyReadonlyArray3<'_, f32>,
+    n_points: usize,
+    num_threads: i64,
+) -> PyResult<(Dist2<'py>, Bound<'py, PyArray1<i64>>)> {
+    let s = patch_values.shape();
+    let shape = (s[0], s[1], s[2]);
+    if patch_indices.shape() != [s[0], s[1]] || weights.shape() != [s[0], s[1]] {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "patch_indices {:?} and weights {:?} must have shape (R, P) = ({}, {}) of patch_values",
+            patch_indices.shape(),
+            weights.shape(),
+            s[0],
+            s[1]
+        )));
+    }
+    let idx = flat("patch_indices", &patch_indices)?;
+    let w = flat("weights", &weights)?;
+    let v = flat("patch_values", &patch_values)?;
+    let (values, owner) = py
+        .detach(|| stitching::stitch(idx, w, v, shape, n_points, num_threads))
+        .map_err(to_py)?;
+    Ok((
+        matrix(py, values, n_points, shape.2)?,
+        owner.into_pyarray(py),
+    ))
+}
+
+/// batched_knn(points (B, P, D) float32, k, exclude_self=True, num_threads=-1) -> (B, P, k) int64
+#[pyfunction]
+#[pyo3(signature = (points, k, exclude_self=true, num_threads=-1))]
+fn batched_knn<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray3<'_, f32>,
+    k: usize,
+    exclude_self: bool,
+    num_threads: i64,
+) -> PyResult<Bound<'py, PyArray3<i64>>> {
+    let s = points.shape();
+    let shape = (s[0], s[1], s[2]);
+    let x = flat("points", &points)?;
+    let out = py
+        .detach(|| knn::batched_knn(x, shape, k, exclude_self, num_threads))
+        .map_err(to_py)?;
+    out.into_pyarray(py).reshape([shape.0, shape.1, k])
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyKdTree>()?;
+    m.add_function(wrap_pyfunction!(farthest_point_sampling, m)?)?;
+    m.add_function(wrap_pyfunction!(farthest_point_sampling_brute, m)?)?;
+    m.add_function(wrap_pyfunction!(patch_weights, m)?)?;
+    m.add_function(wrap_pyfunction!(stitch, m)?)?;
+    m.add_function(wrap_pyfunction!(batched_knn, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,92 @@
+"""Noise models: scale relative to the unit-sphere radius, moments, determinism."""
+
+import numpy as np
+import pytest
+from ipfn_fast.noise import COV_MATRIX, NOISE_KINDS, add_noise, parse_noise_spec
+
+N = 200_000
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    rng = np.random.default_rng(0)
+    pts = rng.random((N, 3)) * 2 - 1
+    # Radius 10 * sqrt(3) around the bbox midpoint (5, 5, 5): the noise unit is that radius.
+    return pts * 10 + 5
+
+
+def _radius(pts):
+    center = (pts.min(0) + pts.max(0)) / 2
+    return np.sqrt(((pts - center) ** 2).sum(1)).max()
+
+
+def test_gaussian_moments(cloud):
+    s = 0.02 * _radius(cloud)
+    off = add_noise(cloud, "gaussian", 0.02, seed=1) - cloud
+    np.testing.assert_allclose(off.mean(0), 0, atol=4 * s / np.sqrt(N))
+    np.testing.assert_allclose(off.std(0), s, rtol=0.01)
+
+
+def test_cov_moments(cloud):
+    s = 0.01 * _radius(cloud)
+    off = add_noise(cloud, "cov", 0.01, seed=2) - cloud
+    np.testing.assert_allclose(np.cov(off.T) / s**2, COV_MATRIX, atol=0.02)
+
+
+def test_discrete_distribution(cloud):
+    s = 0.025 * _radius(cloud)
+    off = add_noise(cloud, "discrete", 0.025, seed=3) - cloud
+    nonzero = np.abs(off) > 0
+    assert (nonzero.sum(1) <= 1).all()
+    np.testing.assert_allclose(np.abs(off[nonzero]), s)
+    assert (~nonzero.any(1)).mean() == pytest.approx(0.4, abs=0.005)
+    for axis in range(3):
+        for sign in (1, -1):
+            frac = (np.sign(off[:, axis]) == sign).mean()
+            assert frac == pytest.approx(0.1, abs=0.004)
+
+
+def test_laplace_moments(cloud):
+    s = 0.01 * _radius(cloud)
+    off = add_noise(cloud, "laplace", 0.01, seed=4) - cloud
+    np.testing.assert_allclose(np.abs(off).mean(0), s, rtol=0.01)  # E|X| = b
+    np.testing.assert_allclose(off.var(0), 2 * s**2, rtol=0.02)
+
+
+def test_uniform_ball(cloud):
+    s = 0.02 * _radius(cloud)
+    off = add_noise(cloud, "uniform_ball", 0.02, seed=5) - cloud
+    r = np.linalg.norm(off, axis=1)
+    assert r.max() <= s * (1 + 1e-12)
+    # Uniform in volume: P(r < s/2) = 1/8, E[r] = 3s/4.
+    assert (r < s / 2).mean() == pytest.approx(1 / 8, abs=0.005)
+    assert r.mean() == pytest.approx(0.75 * s, rel=0.01)
+    np.testing.assert_allclose(off.mean(0), 0, atol=0.01 * s)
+
+
+@pytest.mark.parametrize("kind", NOISE_KINDS)
+def test_deterministic_and_scale_invariant(kind):
+    rng = np.random.default_rng(9)
+    pts = rng.random((500, 3))
+    a = add_noise(pts, kind, 0.01, seed=11)
+    np.testing.assert_array_equal(a, add_noise(pts, kind, 0.01, seed=11))
+    assert not np.array_equal(a, add_noise(pts, kind, 0.01, seed=12)) or kind == "discrete"
+    # Noise is a fraction of the radius: scaling the cloud scales the offsets.
+    b = add_noise(pts * 1000 + 7, kind, 0.01, seed=11)
+    np.testing.assert_allclose(b - (pts * 1000 + 7), (a - pts) * 1000, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(add_noise(pts, kind, 0.0, seed=1), pts)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="kind"):
+        add_noise(np.zeros((3, 3)), "pink", 0.01)
+    with pytest.raises(ValueError, match="scale"):
+        add_noise(np.zeros((3, 3)), "gaussian", -1)
+    with pytest.raises(ValueError, match="points"):
+        add_noise(np.zeros((3, 2)), "gaussian", 0.01)
+    with pytest.raises(ValueError, match="finite"):
+        add_noise(np.full((3, 3), np.nan), "gaussian", 0.01)
+    assert parse_noise_spec("gaussian:0.025") == ("gaussian", 0.025)
+    for bad in ("gaussian", "pink:0.1", "gaussian:x", "gaussian:-1"):
+        with pytest.raises(ValueError):
+            parse_noise_spec(bad)
