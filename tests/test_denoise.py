@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
+import ipfn_fast
 import numpy as np
 import pytest
 import torch
 import trimesh
-
-import ipfn_fast
 from ipfn_fast import _reference, pipeline
 from ipfn_fast.nn import IterativePFN, config_from_preset
 
@@ -30,7 +29,7 @@ def model() -> IterativePFN:
 @pytest.fixture(scope="module")
 def cloud() -> np.ndarray:
     mesh = trimesh.load(MESH, force="mesh")
-    pts, _ = trimesh.sample.sample_surface(mesh, 1200, seed=0)
+    pts, _ = trimesh.sample.sample_surface(mesh, 900, seed=0)
     pts = np.asarray(pts, dtype=np.float64)
     pts += 0.01 * np.linalg.norm(pts - pts.mean(0), axis=1).max() * \
         np.random.default_rng(0).standard_normal(pts.shape)
@@ -69,8 +68,10 @@ def test_contract_torch(cloud, model):
     np.testing.assert_array_equal(out.numpy(), run(cloud, model))
 
 
-def test_deterministic(cloud, model):
-    np.testing.assert_array_equal(run(cloud, model, num_threads=2), run(cloud, model, num_threads=2))
+def test_deterministic_and_independent_of_threads(cloud, model):
+    out = run(cloud, model, num_threads=2, batch_size=4)
+    np.testing.assert_array_equal(out, run(cloud, model, num_threads=2, batch_size=4))
+    np.testing.assert_array_equal(out, run(cloud, model, num_threads=1, batch_size=4))
 
 
 def test_batch_size_does_not_change_the_result(cloud, model):

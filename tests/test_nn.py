@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-
 from ipfn_fast import ops
 from ipfn_fast.nn import PRESETS, DynamicEdgeConv, IterativePFN, ModelConfig, config_from_preset
-from ipfn_fast.nn.fast import FastIterativePFN, fold_batch_norm
+from ipfn_fast.nn.fast import FastIterativePFN, fast_graph, fold_batch_norm
 from ipfn_fast.nn.layers import knn_graph
 
 MESH = "/work/shared/data/meshes/fertility.obj"
@@ -139,6 +138,17 @@ def test_knn_graph_matches_brute_force_distances():
     assert not (index == torch.arange(60).view(1, 60, 1)).any()
     with pytest.raises(ValueError, match="k must be"):
         knn_graph(feats, 60)
+
+
+@pytest.mark.parametrize("dim", [3, 24])
+def test_fast_graph_gives_the_nearest_set(dim):
+    feats = torch.randn(2, 80, dim, generator=torch.Generator().manual_seed(dim))
+    got = fast_graph(feats, 9)
+    dist = torch.cdist(feats.double(), feats.double())
+    dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    torch.testing.assert_close(dist.gather(2, got).sort(-1).values,
+                               dist.sort(-1).values[..., :9])
+    assert not (got == torch.arange(80).view(1, 80, 1)).any()
 
 
 def test_split_edge_linear_equals_concat_formula():

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 
+import ipfn_fast
 import pytest
 import torch
-from safetensors.torch import load_file, save_file
-
-import ipfn_fast
 from ipfn_fast import weights as weights_mod
 from ipfn_fast.nn import IterativePFN, config_from_preset
+from safetensors.torch import load_file, save_file
 
 
 def small_model(**overrides) -> IterativePFN:
@@ -66,7 +65,7 @@ def test_shape_mismatch_is_reported(tmp_path):
 def test_missing_and_unexpected_tensors_are_reported(tmp_path):
     ipfn_fast.save_model(small_model(), tmp_path / "m")
     state = load_file(str(tmp_path / "m.safetensors"))
-    dropped = sorted(state)[0]
+    dropped = min(state)
     del state[dropped]
     state["extra.weight"] = torch.zeros(1)
     save_file(state, str(tmp_path / "m.safetensors"))

@@ -24,6 +24,7 @@ __all__ = [
     "knn",
     "nearest",
     "patch_weights",
+    "select_k_smallest",
     "stitch",
 ]
 
@@ -297,3 +298,28 @@ def batched_knn(
     what = "other points in a patch" if exclude_self else "points in a patch"
     k = _count(k, "k", avail, what) if avail >= 1 else _count(k, "k", 0, what)
     return _core.batched_knn(x, k, bool(exclude_self), _threads(num_threads))
+
+
+def select_k_smallest(
+    sq_dists: Any, k: int, exclude_diagonal: bool = True, num_threads: int = -1
+) -> np.ndarray:
+    """Column indices of the ``k`` smallest entries of every row of a batch of matrices.
+
+    The feature-space kNN graph of the EdgeConv layers: the network computes the
+    ``(B, N, N)`` squared distances with one batched matmul, and this selects the
+    neighbours in one pass (several times faster than ``torch.topk`` on a CPU).
+
+    Args:
+        sq_dists: (B, N, M) real array, e.g. squared distances; finite.
+        k: entries per row, 1 <= k <= M (M - 1 with ``exclude_diagonal``).
+        exclude_diagonal: skip column i of row i (the point itself); needs N <= M.
+
+    Returns:
+        (B, N, k) int64 column indices sorted by (value, index).
+    """
+    x = _float_array(sq_dists, "sq_dists", "(B, N, M)", 3, None)
+    if exclude_diagonal and x.shape[1] > x.shape[2]:
+        raise ValueError(f"exclude_diagonal needs N <= M, got sq_dists of shape {x.shape}")
+    avail = x.shape[2] - 1 if exclude_diagonal else x.shape[2]
+    k = _count(k, "k", max(avail, 0), "candidate columns")
+    return _core.select_k_smallest(x, k, bool(exclude_diagonal), _threads(num_threads))

@@ -20,6 +20,7 @@ import copy
 import functools
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,12 +30,20 @@ import torch
 
 from ipfn_fast import ops
 from ipfn_fast.nn.fast import FastIterativePFN
-from ipfn_fast.nn.layers import knn_graph
 from ipfn_fast.nn.model import IterativePFN
 
-__all__ = ["denoise", "normalize", "Normalization", "PatchPlan", "plan_patches",
-           "filter_patches", "patch_weights_for", "stitch_patches", "resolve_model",
-           "default_batch_size"]
+__all__ = [
+    "Normalization",
+    "PatchPlan",
+    "default_batch_size",
+    "denoise",
+    "filter_patches",
+    "normalize",
+    "patch_weights_for",
+    "plan_patches",
+    "resolve_model",
+    "stitch_patches",
+]
 
 PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
 
@@ -157,23 +166,24 @@ def default_batch_size(device: torch.device, patch_size: int) -> int:
     return (32 if device.type == "cuda" else 8) * scale
 
 
-def _xyz_graph(features: torch.Tensor, k: int) -> torch.Tensor:
-    """kNN graph: the Rust per-patch KD-tree for CPU xyz (about 4x faster than brute force
-    plus topk), :func:`knn_graph` otherwise."""
-    if features.device.type == "cpu" and features.shape[-1] == 3 and features.dtype == torch.float32:
-        return torch.from_numpy(ops.batched_knn(features.numpy(), k))
-    return knn_graph(features, k)
-
-
 def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                    batch_size: int | None = None, device: torch.device | str = "cpu",
-                   progress: bool = False) -> np.ndarray:
+                   progress: bool = False, cpu_workers: int | None = None) -> np.ndarray:
     """Run the network on every patch; returns filtered members in unit-sphere coordinates.
 
     Each patch is translated so its seed is the origin, filtered, and translated back.
+
+    On the CPU the fused network runs batches in ``cpu_workers`` threads with one torch
+    thread each, instead of splitting every op over all cores: an EdgeConv forward is
+    hundreds of mid-sized ops, and with intra-op threads each one waits at a barrier for
+    the slowest core, which measured 2-5x slower than one thread on a shared 2-core
+    machine. Whole batches per thread need no barriers (torch releases the GIL inside
+    ops), and every patch is computed by the same serial kernels whatever the worker
+    count, so the output does not depend on it.
+
     On CUDA the host keeps building and uploading the next batch while the GPU runs (kernel
     launches are asynchronous; results stay on the device until the end); the first
-    layer's xyz graph is computed on the CPU by the Rust core, also overlapped.
+    layer's xyz graph is computed on the host by the Rust core, also overlapped.
 
     Args:
         network: an :class:`IterativePFN` or :class:`FastIterativePFN` on ``device``.
@@ -182,6 +192,7 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         batch_size: patches per network call (None: :func:`default_batch_size`).
         device: where the network runs.
         progress: show a tqdm bar over patches.
+        cpu_workers: CPU threads for the fused network (None: ``torch.get_num_threads()``).
 
     Returns:
         ``(R, P, 3)`` float32 filtered patch members (seed added back).
@@ -194,31 +205,51 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
     fast = isinstance(network, FastIterativePFN)
     k = network.config.k
     out = torch.empty((num_patches, size, 3), dtype=torch.float32, device=device)
+    starts = range(0, num_patches, batch_size)
+    workers = int(cpu_workers or torch.get_num_threads())
+    threaded = fast and device.type == "cpu" and workers > 1 and len(starts) > 1
+
+    def run_batch(start: int) -> int:
+        stop = min(num_patches, start + batch_size)
+        seeds_xyz = unit[plan.seeds[start:stop]]
+        patches = torch.from_numpy(unit[plan.indices[start:stop]] - seeds_xyz[:, None, :])
+        with torch.inference_mode():
+            if fast:
+                # The first graph comes from the Rust KD-tree on the host: on CUDA this
+                # overlaps with the GPU still working on the previous batch.
+                first = torch.from_numpy(
+                    ops.batched_knn(patches.numpy(), k, num_threads=1 if threaded else -1))
+                if device.type == "cuda":
+                    patches = patches.pin_memory().to(device, non_blocking=True)
+                    first = first.pin_memory().to(device, non_blocking=True)
+                filtered = network(patches, first_index=first)
+            else:
+                filtered = network(patches.to(device))
+            seeds_t = torch.from_numpy(seeds_xyz).to(device, non_blocking=True)
+            out[start:stop] = filtered + seeds_t[:, None, :]
+        return stop - start
+
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=num_patches, unit="patch", desc="denoise")
     try:
-        with torch.inference_mode():
-            for start in range(0, num_patches, batch_size):
-                stop = min(num_patches, start + batch_size)
-                idx = plan.indices[start:stop]
-                seeds_xyz = unit[plan.seeds[start:stop]]
-                patches = torch.from_numpy(unit[idx] - seeds_xyz[:, None, :])
-                if fast:
-                    first = torch.from_numpy(ops.batched_knn(patches.numpy(), k))
-                    graph_fn = _xyz_graph if device.type == "cpu" else knn_graph
-                    if device.type == "cuda":
-                        patches = patches.pin_memory().to(device, non_blocking=True)
-                        first = first.pin_memory().to(device, non_blocking=True)
-                    filtered = network(patches, first_index=first, graph_fn=graph_fn)
-                else:
-                    filtered = network(patches.to(device))
-                seeds_t = torch.from_numpy(seeds_xyz).to(device, non_blocking=True)
-                out[start:stop] = filtered + seeds_t[:, None, :]
+        if threaded:
+            previous = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                with ThreadPoolExecutor(max_workers=workers) as pool:
+                    for done in pool.map(run_batch, starts):
+                        if bar is not None:
+                            bar.update(done)
+            finally:
+                torch.set_num_threads(previous)
+        else:
+            for start in starts:
+                done = run_batch(start)
                 if bar is not None:
-                    bar.update(stop - start)
+                    bar.update(done)
     finally:
         if bar is not None:
             bar.close()
@@ -302,7 +333,7 @@ def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
         return points.detach().to("cpu", torch.float64).numpy(), "torch", points.dtype
     try:
         arr = np.asarray(points)
-    except Exception as exc:  # noqa: BLE001 - any conversion failure is a bad argument
+    except Exception as exc:
         raise ValueError(f"points must be an array, got {type(points).__name__}") from exc
     if arr.dtype.kind not in "fiu":
         raise ValueError(f"points must be a real numeric array, got dtype {arr.dtype}")
@@ -351,7 +382,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         device: where the network runs; None = CUDA when available, else the CPU. Patching
             and stitching always run on the CPU (Rust core).
         batch_size: patches per network call (bounds memory); None = 8 on CPU, 32 on CUDA.
-        num_threads: threads for the Rust core and torch; -1 = all cores (torch unchanged).
+        num_threads: threads for the Rust core and the network; -1 = all cores (torch's
+            own setting). On the CPU the network runs that many batches side by side, one
+            torch thread each (see :func:`filter_patches`); the result does not depend on it.
         progress: show a tqdm bar over patches.
         nan_policy: "raise" (ValueError for non-finite rows) or "keep" (pass them through
             untouched and filter only the finite rows).
@@ -398,10 +431,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(device)
-    if not isinstance(network, FastIterativePFN) and network is model:
-        # Never move the caller's module: copy it when it lives elsewhere.
-        if any(p.device != device for p in network.parameters()):
-            network = copy.deepcopy(network)
+    # Never move the caller's module: copy it when it lives elsewhere.
+    tensors = [*network.parameters(), *network.buffers()]
+    if network is model and any(t.device != device for t in tensors):
+        network = copy.deepcopy(network)
     network = network.to(device)
 
     with _torch_threads(num_threads):

@@ -19,7 +19,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +55,9 @@ class TrainConfig:
         loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
         patches_per_cloud: patches drawn from one noisy instance before it is redrawn.
         streams: noisy instances alive at once (a batch mixes shapes).
-        val_every: steps between validations (and checkpoints).
+        val_every: steps between validations (each followed by a checkpoint).
+        checkpoint_every: steps between checkpoints.
+        val_noise, val_points: Gaussian noise and size of the validation clouds.
         seed: seed of the whole data stream and of the weight initialisation.
     """
 
@@ -66,8 +70,9 @@ class TrainConfig:
     patches_per_cloud: int = 32
     streams: int = 4
     val_every: int = 200
+    checkpoint_every: int = 25
     val_noise: float = 0.015
-    val_points: int = 10000
+    val_points: int = 5000
     plateau_patience: int = 10
     plateau_factor: float = 0.5
     min_lr: float = 1e-7
@@ -502,8 +507,14 @@ class Trainer:
             bar = tqdm(total=max_steps, initial=self.step, desc="train", dynamic_ncols=True)
         start = time.monotonic()
         running = None
+        # SIGTERM (a scheduler's preemption, `kill`) ends the run after the current step with
+        # a checkpoint, like Ctrl-C; background jobs ignore SIGINT, so both are needed.
+        stop = {"requested": False}
+        previous_handler = None
+        if threading.current_thread() is threading.main_thread():
+            previous_handler = signal.signal(signal.SIGTERM, lambda *_: stop.update(requested=True))
         try:
-            while self.step < max_steps:
+            while self.step < max_steps and not stop["requested"]:
                 if max_seconds is not None and time.monotonic() - start > max_seconds:
                     break
                 t0 = time.monotonic()
@@ -522,6 +533,7 @@ class Trainer:
                             self.best_val = val_cd
                             self.save("best")
                     val = val_cd
+                if self.step % self.config.val_every == 0 or self.step % self.config.checkpoint_every == 0:
                     self.save()
                 if self.step % log_every == 0 or val != "":
                     writer.writerow([self.step, self.step * self.config.batch_size,
@@ -529,6 +541,8 @@ class Trainer:
                                      self.optimizer.param_groups[0]["lr"], loss, *per_module, val])
                     log.flush()
         finally:
+            if previous_handler is not None:
+                signal.signal(signal.SIGTERM, previous_handler)
             if bar is not None:
                 bar.close()
             self.save()

@@ -23,8 +23,13 @@ from safetensors.torch import load_file, save_file
 
 from ipfn_fast.nn.model import IterativePFN, ModelConfig
 
-__all__ = ["save_model", "load_model", "shipped_weights_dir", "resolve_weights_path",
-           "WEIGHTS_FORMAT"]
+__all__ = [
+    "WEIGHTS_FORMAT",
+    "load_model",
+    "resolve_weights_path",
+    "save_model",
+    "shipped_weights_dir",
+]
 
 WEIGHTS_FORMAT = "ipfn_fast.weights/1"
 
@@ -79,7 +84,8 @@ def save_model(model: IterativePFN, path: str | os.PathLike,
         ``(weights_path, config_path)``.
     """
     if not isinstance(model, IterativePFN):
-        raise ValueError(f"model must be an IterativePFN, got {type(model).__name__}")
+        # ValueError, not TypeError: the package reports every bad argument the same way.
+        raise ValueError(f"model must be an IterativePFN, got {type(model).__name__}")  # noqa: TRY004
     stem = _stem(path)
     stem.parent.mkdir(parents=True, exist_ok=True)
     weights_path, config_path = stem.with_suffix(".safetensors"), stem.with_suffix(".json")

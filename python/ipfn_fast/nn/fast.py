@@ -24,12 +24,13 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ipfn_fast.nn.layers import DynamicEdgeConv, knn_graph
 
-__all__ = ["FastIterativePFN", "FusedEdgeConv", "fold_batch_norm"]
+__all__ = ["FastIterativePFN", "FusedEdgeConv", "fast_graph", "fold_batch_norm"]
 
 # Bytes of edge activations handled per chunk. Measured on a 2-core AVX-512 machine
 # (benches/bench_network.py): 2-8 MB chunks run the dominant 512x512 edge matmul at the
@@ -37,6 +38,37 @@ __all__ = ["FastIterativePFN", "FusedEdgeConv", "fold_batch_norm"]
 DEFAULT_CHUNK_BYTES = 4 << 20
 
 GraphFn = Callable[[Tensor, int], Tensor]
+
+
+def fast_graph(features: Tensor, k: int) -> Tensor:
+    """kNN graph for inference, as a neighbour *set* (order unspecified: max aggregation
+    does not care). Same sets as :func:`~ipfn_fast.nn.layers.knn_graph` up to ties.
+
+    On the CPU: xyz graphs from the Rust per-patch KD-tree, feature graphs from one fused
+    ``baddbmm`` score matrix and ``numpy.argpartition`` (introselect), which measured about
+    2.3x faster than ``torch.topk`` on ``(1000, 1000)`` rows. Elsewhere: :func:`knn_graph`.
+
+    Args:
+        features: ``(B, N, F)`` float tensor.
+        k: neighbours per point (the point itself excluded), ``k < N``.
+
+    Returns:
+        ``(B, N, k)`` int64 indices local to each patch.
+    """
+    if features.device.type != "cpu" or features.dtype != torch.float32:
+        return knn_graph(features, k)
+    _, num_points, dim = features.shape
+    if not 0 < k < num_points:
+        raise ValueError(f"k must be in [1, {num_points - 1}] for patches of {num_points} points, got {k}")
+    if dim == 3:
+        from ipfn_fast import ops
+
+        return torch.from_numpy(ops.batched_knn(features.numpy(), k))
+    sq_norm = (features * features).sum(-1)
+    scores = torch.baddbmm(sq_norm.unsqueeze(1), features, features.transpose(1, 2), alpha=-2.0)
+    scores.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    nearest = np.argpartition(scores.numpy(), k - 1, axis=-1)[..., :k]
+    return torch.from_numpy(np.ascontiguousarray(nearest))
 
 
 def fold_batch_norm(linear_weight: Tensor, linear_bias: Tensor | None,
@@ -151,7 +183,7 @@ class FastIterationModule(nn.Module):
         # A few small Linears: not worth rewriting. Copied so the fast model is a snapshot.
         self.decoder = copy.deepcopy(module.decoder).requires_grad_(False)
 
-    def forward(self, x: Tensor, graph_fn: GraphFn = knn_graph,
+    def forward(self, x: Tensor, graph_fn: GraphFn = fast_graph,
                 first_index: Tensor | None = None) -> Tensor:
         features = []
         h = x
@@ -188,14 +220,14 @@ class FastIterativePFN(nn.Module):
         self.eval()
 
     @classmethod
-    def from_model(cls, model: nn.Module, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> "FastIterativePFN":
+    def from_model(cls, model: nn.Module, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> FastIterativePFN:
         if isinstance(model, FastIterativePFN):
             return model
         return cls(model, chunk_bytes)
 
     @torch.inference_mode()
     def forward(self, x: Tensor, return_all: bool = False,
-                first_index: Tensor | None = None, graph_fn: GraphFn = knn_graph):
+                first_index: Tensor | None = None, graph_fn: GraphFn = fast_graph):
         """Filter patches.
 
         Args:
@@ -203,7 +235,8 @@ class FastIterativePFN(nn.Module):
             return_all: return the list of the T intermediate patches.
             first_index: optional ``(B, N, k)`` xyz kNN graph of ``x`` (e.g. from the Rust
                 ``batched_knn``), used by the first layer of the first module only.
-            graph_fn: ``(features (B, N, F), k) -> (B, N, k)`` graph builder.
+            graph_fn: ``(features (B, N, F), k) -> (B, N, k)`` graph builder
+                (default :func:`fast_graph`; pass :func:`knn_graph` for the reference's).
         """
         if x.dim() != 3 or x.shape[-1] != 3:
             raise ValueError(f"expected patches of shape (B, N, 3), got {tuple(x.shape)}")

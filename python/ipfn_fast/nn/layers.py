@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["knn_graph", "gather_neighbours", "DynamicEdgeConv", "LinearBnRelu"]
+__all__ = ["DynamicEdgeConv", "LinearBnRelu", "gather_neighbours", "knn_graph"]
 
 
 def knn_graph(features: Tensor, k: int) -> Tensor:
@@ -24,7 +24,7 @@ def knn_graph(features: Tensor, k: int) -> Tensor:
         ``(B, N, k)`` int64 tensor of neighbour indices local to each patch, nearest first.
         The point itself is excluded by index (a duplicate point still counts as a neighbour).
     """
-    batch, num_points, _ = features.shape
+    _batch, num_points, _ = features.shape
     if not 0 < k < num_points:
         raise ValueError(f"k must be in [1, {num_points - 1}] for patches of {num_points} points, got {k}")
     with torch.no_grad():
@@ -33,6 +33,13 @@ def knn_graph(features: Tensor, k: int) -> Tensor:
         # |a_i - b_j|^2 = |a_i|^2 + (|b_j|^2 - 2 a_i.b_j): the first term is constant along a
         # row, so ranking by the second needs one fused baddbmm and no (N, N, F) tensor.
         scores = torch.baddbmm(sq_norm.unsqueeze(1), feats, feats.transpose(1, 2), alpha=-2.0)
+        if scores.device.type == "cpu" and scores.dtype == torch.float32:
+            # One-pass selection in the Rust core, ~3x faster than torch.topk on a CPU and
+            # the same (score, index) order. The matrix is made right here, so the public
+            # wrapper's validation (ops.select_k_smallest) is skipped.
+            from ipfn_fast import _core
+
+            return torch.from_numpy(_core.select_k_smallest(scores.contiguous().numpy(), k, True, -1))
         scores.diagonal(dim1=1, dim2=2).fill_(float("inf"))
         return scores.topk(k, dim=-1, largest=False, sorted=True).indices
 
@@ -54,12 +61,25 @@ def gather_neighbours(values: Tensor, index: Tensor) -> Tensor:
 
 
 class LinearBnRelu(nn.Module):
-    """``ReLU(BatchNorm(Linear(x)))`` over the last dimension of a tensor of any rank."""
+    """``ReLU(BatchNorm(Linear(x)))`` over the last dimension of a tensor of any rank.
+
+    Args:
+        in_channels: input size F.
+        out_channels: output size F'.
+
+    Shapes:
+        - input: ``(..., F)``; output: ``(..., F')`` (BatchNorm statistics over all but the
+          last dimension)
+    """
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
         self.linear = nn.Linear(in_channels, out_channels)
         self.norm = nn.BatchNorm1d(out_channels)
+
+    def reset_parameters(self) -> None:
+        self.linear.reset_parameters()
+        self.norm.reset_parameters()
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.relu(batch_norm_last(self.norm, self.linear(x)))

@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from ipfn_fast.nn.layers import DynamicEdgeConv
 
-__all__ = ["ModelConfig", "IterationModule", "IterativePFN", "PRESETS", "config_from_preset"]
+__all__ = ["PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "ModelConfig":
+    def from_dict(cls, data: dict) -> ModelConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - names
         if unknown:
@@ -120,6 +120,11 @@ class IterationModule(nn.Module):
             layers += [nn.Linear(sizes[i], sizes[i + 1], bias=(i > 0)), nn.ReLU()]
         layers += [nn.Linear(sizes[-1], 3), nn.Tanh()]
         self.decoder = nn.Sequential(*layers)
+
+    def reset_parameters(self) -> None:
+        for module in self.modules():
+            if module is not self and hasattr(module, "reset_parameters"):
+                module.reset_parameters()
 
     def forward(self, x: Tensor, reference: bool = False) -> Tensor:
         features = []

@@ -231,3 +231,76 @@ pub fn knn_brute(points: &[[f32; 3]], q: &[f32; 3], k: usize) -> (Vec<u32>, Vec<
     all.truncate(k);
     all.into_iter().map(|(d, i)| (i, d)).unzip()
 }
+
+/// The `k` smallest entries of every row of `B` square-or-rectangular distance matrices
+/// (row-major `(B, N, M)`), as column indices sorted by `(value, index)`: the feature-space
+/// kNN graph of the EdgeConv layers once a BLAS matmul has produced the distances.
+/// With `exclude_diagonal`, column `i` of row `i` is skipped (the point itself).
+///
+/// One pass per row with a sorted buffer of `k`: almost every entry is rejected by a single
+/// comparison with the current k-th value, so this is bound by reading the matrix.
+pub fn select_k_smallest(
+    values: &[f32],
+    shape: (usize, usize, usize),
+    k: usize,
+    exclude_diagonal: bool,
+    num_threads: i64,
+) -> Result<Vec<i64>> {
+    let (b, n, m) = shape;
+    if b == 0 || n == 0 || m == 0 {
+        return invalid(format!(
+            "sq_dists must be a non-empty (B, N, M) array, got ({b}, {n}, {m})"
+        ));
+    }
+    if values.len() != b * n * m {
+        return invalid(format!(
+            "sq_dists has {} values, expected {b}*{n}*{m}",
+            values.len()
+        ));
+    }
+    if exclude_diagonal && n > m {
+        return invalid(format!(
+            "exclude_diagonal needs N <= M, got N = {n}, M = {m}"
+        ));
+    }
+    let available = if exclude_diagonal { m - 1 } else { m };
+    check_count("k", k, available, "candidate columns")?;
+    let mut out = vec![0i64; b * n * k];
+    with_threads(num_threads, || {
+        out.par_chunks_mut(k)
+            .zip(values.par_chunks(m))
+            .enumerate()
+            .with_min_len(64)
+            .for_each_init(
+                || Vec::with_capacity(k + 1),
+                |buf: &mut Vec<(f32, u32)>, (row_id, (out_row, row))| {
+                    let skip = if exclude_diagonal { row_id % n } else { usize::MAX };
+                    select_row(row, k, skip, buf);
+                    for (o, &(_, j)) in out_row.iter_mut().zip(buf.iter()) {
+                        *o = j as i64;
+                    }
+                },
+            );
+    });
+    Ok(out)
+}
+
+/// Sorted `(value, column)` of the `k` smallest entries of `row`, skipping column `skip`.
+/// NaN compares greater than everything (`total_cmp`), so it is only picked when it must be.
+fn select_row(row: &[f32], k: usize, skip: usize, buf: &mut Vec<(f32, u32)>) {
+    buf.clear();
+    for (j, &v) in row.iter().enumerate() {
+        if j == skip {
+            continue;
+        }
+        if buf.len() == k {
+            // Strictly smaller only: equal values keep the lower column (scan order).
+            if v.total_cmp(&buf[k - 1].0).is_ge() {
+                continue;
+            }
+            buf.pop();
+        }
+        let pos = buf.partition_point(|e| e.0.total_cmp(&v).is_le());
+        buf.insert(pos, (v, j as u32));
+    }
+}

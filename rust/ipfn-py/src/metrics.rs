@@ -4,16 +4,11 @@
 //! the unit-sphere normalisation; here shapes are checked again and the GIL is released
 //! around every kernel.
 use ipfn_core::metrics;
-use ipfn_core::IpfnError;
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-fn to_py(err: IpfnError) -> PyErr {
-    match err {
-        IpfnError::InvalidArgument(msg) => PyValueError::new_err(msg),
-    }
-}
+use crate::convert::to_py;
 
 /// Borrows an `(n, cols)` C-contiguous array as a flat slice, naming the argument on error.
 fn flat<'a, T: numpy::Element>(
@@ -28,8 +23,8 @@ fn flat<'a, T: numpy::Element>(
             shape[0], shape[1]
         )));
     }
-    arr.as_slice()
-        .map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous")))
+    // Shared check: `as_slice` alone would also accept (and transpose) Fortran order.
+    crate::convert::flat(name, arr)
 }
 
 /// nn_sq_dists(src, dst, num_threads=-1) -> (n,) float64: squared distance from each row of
