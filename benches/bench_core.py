@@ -1,6 +1,6 @@
 """Benchmarks of the Rust core against the usual peers, grouped by cloud size.
 
-Usage: python benches/bench_core.py --sizes 50000,1000000 --repeats 5
+Usage: python benches/bench_core.py --sizes 50000,1000000 --repeats 5 [--only W4]
 
 Clouds: points sampled on a torus surface, normalised to the unit sphere, 2 % Gaussian
 noise; R = 6N/1000 seeds (SPEC section 2). Every time is the median of --repeats runs with
@@ -73,36 +73,26 @@ def bandwidth() -> float:
     return 2 * src.nbytes / t
 
 
-def peak_rss_delta(fn: Callable[[], object]) -> float | None:
-    """Peak-RSS growth in bytes during fn(), via /proc/self/clear_refs (Linux), else None."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")  # reset VmHWM to the current RSS
-
-        def read(key: str) -> int:
-            with open("/proc/self/status") as f:
-                for line in f:
-                    if line.startswith(key):
-                        return int(line.split()[1]) * 1024
-            raise KeyError(key)
-
-        before = read("VmRSS:")
-        fn()
-        return float(read("VmHWM:") - before)
-    except OSError:
-        return None
-
-
-def run_size(n: int, repeats: int, bw: float) -> None:
-    from pykdtree.kdtree import KDTree as PyKDTree
-    from scipy.spatial import cKDTree
-
+def run_size(n: int, repeats: int, bw: float, only: set[str]) -> None:
     pts = surface_cloud(n)
     r = 6 * n // 1000
     k = 1000
     rng = np.random.default_rng(1)
     seeds = np.sort(rng.choice(n, r, replace=False)).astype(np.int64)
+    if "W1" in only:
+        run_w1(pts, seeds, k, repeats, bw)
+    if "W2" in only:
+        run_w2(pts, r, n, repeats)
+    if "W3" in only:
+        run_w3(pts, seeds, k, r, n, repeats)
+    if "W4" in only:
+        run_w4(pts, seeds, k, r, n, repeats, bw)
 
+
+def run_w1(pts: np.ndarray, seeds: np.ndarray, k: int, repeats: int, bw: float) -> None:
+    from scipy.spatial import cKDTree
+
+    n, r = len(pts), len(seeds)
     # W1 patch building: build + k = 1000 sorted queries with distances.
     t_ours = timeit(lambda: ipfn_fast.KDTree(pts).build_patches(seeds, k), repeats)
     record("W1 patches k=1000", n, "ipfn_fast KDTree.build_patches", t_ours, None)
@@ -118,6 +108,8 @@ def run_size(n: int, repeats: int, bw: float) -> None:
         "write-only floor",
     )
 
+
+def run_w2(pts: np.ndarray, r: int, n: int, repeats: int) -> None:
     # W2 exact FPS from index 0, R samples.
     t_ours = timeit(lambda: ipfn_fast.farthest_point_sampling(pts, r, start=0), repeats)
     record("W2 FPS exact", n, "ipfn_fast farthest_point_sampling", t_ours, None)
@@ -138,6 +130,10 @@ def run_size(n: int, repeats: int, bw: float) -> None:
         "1 run" if n > 100_000 else "",
     )
 
+
+def run_w3(pts: np.ndarray, seeds: np.ndarray, k: int, r: int, n: int, repeats: int) -> None:
+    from pykdtree.kdtree import KDTree as PyKDTree
+
     # W3 graph kNN, k = 32, inside 300 patches of 1000 points.
     patch_idx, _ = ipfn_fast.build_patches(pts, seeds[:300] if r >= 300 else seeds, k)
     patches = np.ascontiguousarray(pts[patch_idx] - pts[patch_idx[:, :1]])
@@ -156,6 +152,10 @@ def run_size(n: int, repeats: int, bw: float) -> None:
     t = timeit(torch_knn, repeats)
     record("W3 graph kNN k=32", n, "torch cdist + topk", t, t_ours)
 
+
+def run_w4(
+    pts: np.ndarray, seeds: np.ndarray, k: int, r: int, n: int, repeats: int, bw: float
+) -> None:
     # W4 stitching of R patches of 1000 into N points.
     idx, d = ipfn_fast.build_patches(pts, seeds, k)
     w = ipfn_fast.patch_weights(d)
@@ -191,12 +191,53 @@ def run_size(n: int, repeats: int, bw: float) -> None:
     record("W4 stitch", n, "numpy maximum.at scatter", t, t_ours)
     moved = idx.nbytes + w.nbytes + vals.nbytes + n * (3 * 4 + 8 + 8)
     record("W4 stitch", n, "floor: bytes moved / bandwidth", moved / bw, t_ours)
-    rss = peak_rss_delta(lambda: ipfn_fast.stitch(idx, w, vals, n))
-    if rss is not None:
-        print(
-            f"{'W4 stitch':<22} {n:>9,} peak RSS delta of one stitch call: {rss / 2**20:.1f} MiB",
-            flush=True,
+    rss = stitch_peak_rss(idx, w, vals, n)
+    print(
+        f"{'W4 stitch':<22} {n:>9,} peak RSS growth of one stitch call (fresh process): "
+        f"{rss / 2**20:.1f} MiB",
+        flush=True,
+    )
+
+
+_RSS_CHILD = """
+import gc, resource, sys
+import numpy as np
+import ipfn_fast
+d = sys.argv[1]
+idx, w, vals = (np.load(f"{d}/{k}.npy") for k in ("idx", "w", "vals"))
+gc.collect()
+try:  # np.load's temporary copies raised the peak: reset it to the current RSS (Linux)
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+except OSError:
+    pass
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+out = ipfn_fast.stitch(idx, w, vals, int(sys.argv[2]))
+after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print((after - before) * 1024)
+"""
+
+
+def stitch_peak_rss(idx: np.ndarray, w: np.ndarray, vals: np.ndarray, n: int) -> float:
+    """Peak-RSS growth in bytes of one stitch call, in a child that holds only the inputs.
+
+    In this process freed heap is reused (the timing runs already grew it), so the delta
+    would read 0; a fresh interpreter that only loads the inputs sees the call's real peak
+    (ru_maxrss after - before, the peak reset after loading; the output arrays count).
+    """
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        for name, a in (("idx", idx), ("w", w), ("vals", vals)):
+            np.save(f"{d}/{name}.npy", a)
+        out = subprocess.run(
+            [sys.executable, "-c", _RSS_CHILD, d, str(n)],
+            check=True,
+            capture_output=True,
+            text=True,
         )
+    return float(out.stdout.split()[-1])
 
 
 def run_nearest(repeats: int) -> None:
@@ -219,14 +260,21 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--sizes", default="50000,1000000", help="comma-separated cloud sizes N")
     ap.add_argument("--repeats", type=int, default=5, help="runs per timing (median)")
+    ap.add_argument(
+        "--only",
+        default="W1,W2,W3,W4,W5",
+        help="comma-separated workloads to run, e.g. --only W4 (default: all)",
+    )
     args = ap.parse_args(argv)
+    only = {s.strip().upper() for s in args.only.split(",") if s.strip()}
     sizes = [int(s) for s in args.sizes.split(",") if s]
     bw = bandwidth()
     print(f"memory bandwidth (numpy copy, read+write): {bw / 1e9:.1f} GB/s", flush=True)
     print(f"{'workload':<22} {'N':>9} {'implementation':<34} {'median':>13} {'x ours':>10}")
     for n in sizes:
-        run_size(n, args.repeats, bw)
-    run_nearest(args.repeats)
+        run_size(n, args.repeats, bw, only)
+    if "W5" in only:
+        run_nearest(args.repeats)
 
 
 if __name__ == "__main__":

@@ -161,13 +161,15 @@ def main() -> None:
             print(f"{preset}: fast forward is {times['reference'] / times['fast']:.2f}x "
                   f"the reference")
 
-    print("\n| preset | points | patches | end to end s | network s | outside network |")
+    print("\n| preset | points | patches | end to end s | network s (thread-s / workers) "
+          "| outside network |")
     print("|---|---|---|---|---|---|")
     for preset in args.e2e_presets.split(","):
         for n in (int(s) for s in args.sizes.split(",")):
             if preset == "paper" and n > args.paper_max_points:
                 continue
             total, inside = end_to_end(preset, n, None)
+            inside /= torch.get_num_threads()  # denoise runs this many batches side by side
             patches = int(6 * n // 1000)
             print(f"| {preset} | {n} | {patches} | {total:.2f} | {inside:.2f} | "
                   f"{100 * (total - inside) / total:.1f} % |", flush=True)

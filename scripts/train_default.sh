@@ -13,5 +13,5 @@ VAL_MESHES="$DATA/m60.off $DATA/trim-star.obj"
 exec python3 -m ipfn_fast.train \
   --meshes "$DATA" --exclude "$EVAL_MESHES" --val $VAL_MESHES \
   --out "${RUN_DIR:-runs/default}" --preset "${PRESET:-lite}" \
-  --patch-size 1000 --batch-size "${BATCH:-8}" --lr 1e-4 \
+  --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-1e-3}" --patience "${PATIENCE:-3}" \
   --val-every "${VAL_EVERY:-100}" --hours "${HOURS:-2.5}" --no-progress "$@"

@@ -168,16 +168,28 @@ def test_fold_batch_norm_is_exact():
 
 # --- fast path against the reference -----------------------------------------------------
 
+@pytest.fixture
+def one_torch_thread():
+    """The fused layers chunk their edges only with one torch thread (as denoise runs them)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.mark.parametrize("chunked", [True, False])
 @pytest.mark.parametrize("preset", ["lite", "paper", "dpfn"])
-def test_fast_path_equals_reference_in_float64(preset):
+def test_fast_path_equals_reference_in_float64(preset, chunked, request):
     """Exact algebra: in float64 the fused network is the formula, to rounding (1e-10)."""
+    if chunked:
+        request.getfixturevalue("one_torch_thread")
     model = make_model(preset).double()
-    fast = model.fuse(chunk_bytes=1 << 16)  # small chunks: exercise the chunk loop
-    x = 0.1 * torch.randn(2, 120, 3, dtype=torch.float64)
+    fast = model.fuse(chunk_bytes=1 << 16)  # small chunks: many rounds of the chunk loop
+    x = 0.1 * torch.randn(2, 80, 3, dtype=torch.float64)
     with torch.inference_mode():
         expected = model(x, reference=True, return_all=True)
         got = fast(x, return_all=True)
-    for e, g in zip(expected, got):
+    for e, g in zip(expected, got, strict=True):
         torch.testing.assert_close(g, e, rtol=0, atol=1e-10)
 
 

@@ -191,6 +191,22 @@ def test_stitch_full_pipeline_deterministic():
     np.testing.assert_array_equal(results[0][0], rv)
 
 
+def test_stitch_many_blocks_and_chunks():
+    # N > 2^16 points: several point blocks of the partitioned kernel; R*P > 2^17 memberships:
+    # several partition chunks. Points past 140_000 are in no patch (owner -1).
+    n, r, p = 150_000, 20, 8000
+    g = np.random.default_rng(11)
+    idx = g.integers(0, 140_000, (r, p))
+    w = g.integers(0, 8, (r, p)).astype(np.float32) / 8  # many exact ties
+    v = g.standard_normal((r, p, 3)).astype(np.float32)
+    rv, ro = ref.stitch_naive(idx, w, v, n)
+    for t in (-1, 1, 2, 3):
+        values, owner = ipfn_fast.stitch(idx, w, v, n, num_threads=t)
+        np.testing.assert_array_equal(owner, ro)
+        np.testing.assert_array_equal(values, rv)
+    assert (owner[140_000:] == -1).all()
+
+
 @pytest.mark.parametrize(
     "convert",
     [
@@ -349,6 +365,15 @@ V = np.ones((2, 2, 3), np.float32)
         ((IDX, W, V[0], 3), r"patch_values must have shape \(R, P, C\)"),
         ((IDX, W * np.nan, V, 3), "weights must not contain NaN"),
         ((IDX, W, V * np.inf, 3), "patch_values must be finite"),
+        (
+            (IDX, W, np.where(np.arange(12).reshape(2, 2, 3) == 7, np.nan, V), 3),
+            r"patch_values must be finite, but entry \(1, 0, 1\) is NaN",
+        ),
+        (
+            (IDX, np.array([[1, 1], [np.nan, 1]], np.float32), V, 3),
+            r"weights must not contain NaN \(flat index 2\)",
+        ),
+        ((IDX - 1, W, V, 3), r"patch_indices must lie in \[0, 3\), got index -1"),
         ((IDX.astype(float), W, V, 3), "patch_indices must be an integer array"),
         ((IDX, W, V, 0), "n_points must be >= 1"),
         ((IDX, W, V, 2.0), "n_points must be an integer"),

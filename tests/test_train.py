@@ -66,9 +66,16 @@ def test_patches_are_centred_and_weighted(tiny_mesh, tmp_path):
     np.testing.assert_array_equal(noisy, again[0])
 
 
+def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
+    trainer = _trainer(tiny_mesh, tmp_path)
+    noisy = torch.from_numpy(trainer.sampler.patch(0)[0])[None]
+    with torch.no_grad():
+        assert torch.equal(trainer.model(noisy), noisy)
+
+
 def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path):
     torch.set_num_threads(1)
-    trainer = _trainer(tiny_mesh, tmp_path)
+    trainer = _trainer(tiny_mesh, tmp_path, identity_start=False)  # random start: big loss
     losses = [trainer.train_step()[0] for _ in range(40)]
     assert np.mean(losses[-8:]) < 0.7 * np.mean(losses[:8])
 
@@ -89,6 +96,17 @@ def test_checkpoint_resumes_to_the_same_state(tiny_mesh, tmp_path):
         assert torch.equal(pa, pb), name
     meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
     assert meta["samples_seen"] == 6 and meta["model_config"]["k"] == 8
+
+    import ipfn_fast
+
+    exported = T.export_checkpoint(tmp_path / "a", tmp_path / "w.safetensors")
+    loaded = ipfn_fast.load_model(exported)
+    assert loaded.config == TINY
+    # The exported weights are the checkpoint's (step 3), not a's current ones (step 5).
+    c = _trainer(tiny_mesh, tmp_path / "a")
+    c.load()
+    for (name, pa), (_, pb) in zip(c.model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(pa, pb), name
 
 
 def test_resume_refuses_a_different_architecture(tiny_mesh, tmp_path):

@@ -263,20 +263,30 @@ def stitch(
         raise ValueError(f"n_points must be an integer, got {n_points!r}") from None
     if n < 1:
         raise ValueError(f"n_points must be >= 1, got {n}")
-    idx = _index_array(patch_indices, "patch_indices", 2, n)
+    # The content checks (indices in [0, n), no NaN weight, finite values) run in Rust, fused
+    # into the kernel's first pass; they raise ValueError naming the argument as here.
+    idx = _to_numpy(patch_indices, "patch_indices")
+    if idx.size == 0:
+        raise ValueError(f"patch_indices must not be empty, got shape {idx.shape}")
+    if idx.dtype.kind not in "iu":
+        raise ValueError(f"patch_indices must be an integer array, got dtype {idx.dtype}")
+    if idx.ndim != 2:
+        raise ValueError(f"patch_indices must be 2-D, got shape {idx.shape}")
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
     w = _to_numpy(weights, "weights")
     if w.dtype.kind not in "fiu":
         raise ValueError(f"weights must be a real numeric array, got dtype {w.dtype}")
     w = np.ascontiguousarray(w, dtype=np.float32)
     if w.shape != idx.shape:
         raise ValueError(f"weights must have the shape of patch_indices {idx.shape}, got {w.shape}")
-    if np.isnan(w).any():
-        raise ValueError("weights must not contain NaN")
-    v = _float_array(patch_values, "patch_values", "(R, P, C)", 3, None)
-    if v.shape[:2] != idx.shape:
+    v = _to_numpy(patch_values, "patch_values")
+    if v.dtype.kind not in "fiu":
+        raise ValueError(f"patch_values must be a real numeric array, got dtype {v.dtype}")
+    if v.ndim != 3 or v.shape[:2] != idx.shape or v.shape[2] == 0:
         raise ValueError(
             f"patch_values must have shape (R, P, C) with (R, P) = {idx.shape}, got {v.shape}"
         )
+    v = np.ascontiguousarray(v, dtype=np.float32)
     return _core.stitch(idx, w, v, n, _threads(num_threads))
 
 

@@ -372,7 +372,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     Args:
         points: ``(N, 3)`` numpy array or torch tensor, any real dtype, any units.
         model: None (the shipped "default" weights), a shipped-weights name, a path to
-            ``X.safetensors``, or an :class:`IterativePFN` (not modified).
+            ``X.safetensors``, an :class:`IterativePFN` (never modified or moved; it is run
+            as in eval mode, with its BatchNorm running statistics), or a
+            :class:`~ipfn_fast.nn.fast.FastIterativePFN`.
         patch_size: P, points per patch (1000 in the paper, 100 for Kinect scans). Clouds of
             at most P points are one patch.
         seed_k: patch oversampling factor (6).

@@ -35,7 +35,7 @@ from ipfn_fast.nn import IterativePFN, ModelConfig, config_from_preset
 
 __all__ = [
     "TrainConfig", "CloudBank", "PatchSampler", "adaptive_loss", "Trainer", "main",
-    "target_sigmas",
+    "target_sigmas", "export_checkpoint",
 ]
 
 # Purposes of the seeded generators: keeps the streams independent of each other.
@@ -50,6 +50,9 @@ class TrainConfig:
         patch_size: P, points of a noisy training patch; the clean patch has 1.2 P.
         batch_size: patches per optimiser step.
         lr: Adam learning rate (paper: 1e-4).
+        identity_start: zero the last decoder Linear of every module, so the untrained
+            network is the identity (d = 0) instead of random tanh displacements of ~0.3;
+            saves the first hundreds of steps on a small CPU budget.
         sigma_range: per-cloud Gaussian noise std, fraction of the unit-sphere radius.
         scale_range: random scale augmentation.
         loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
@@ -64,6 +67,7 @@ class TrainConfig:
     patch_size: int = 1000
     batch_size: int = 8
     lr: float = 1e-4
+    identity_start: bool = True
     sigma_range: tuple[float, float] = (0.005, 0.02)
     scale_range: tuple[float, float] = (0.8, 1.2)
     loss: str = "adaptive"
@@ -389,6 +393,12 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(train_config.seed)
         self.model = IterativePFN(model_config)
+        if train_config.identity_start:
+            with torch.no_grad():
+                for module in self.model.iteration_modules:
+                    last = [m for m in module.decoder if isinstance(m, torch.nn.Linear)][-1]
+                    last.weight.zero_()
+                    last.bias.zero_()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train_config.lr)
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, mode="min", factor=train_config.plateau_factor,
@@ -549,6 +559,31 @@ class Trainer:
             log.close()
 
 
+def export_checkpoint(run_dir: str | Path, out_path: str | Path, name: str = "checkpoint",
+                      extra: dict | None = None) -> Path:
+    """Write the model of ``run_dir/name.*`` (a training checkpoint) as shippable weights
+    (``out_path`` .safetensors + .json, :func:`ipfn_fast.save_model`), without touching the
+    run: safe while training goes on."""
+    from ipfn_fast.weights import save_model
+
+    run_dir = Path(run_dir)
+    meta = json.loads((run_dir / f"{name}.json").read_text())
+    tensors = load_file(str(run_dir / f"{name}.safetensors"))
+    model = IterativePFN(ModelConfig.from_dict(meta["model_config"]))
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    facts = {
+        "steps": meta["step"],
+        "samples_seen": meta["samples_seen"],
+        "cpu_hours": meta["train_seconds"] / 3600.0,
+        "best_val_cd": meta["best_val"],
+        "train_config": meta["train_config"],
+        "checkpoint": f"{run_dir.name}/{name}",
+    }
+    facts.update(extra or {})
+    save_model(model, out_path, training=facts)
+    return Path(out_path)
+
+
 # --------------------------------------------------------------------------------------
 # Command line
 
@@ -582,6 +617,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patch-size", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--patience", type=int, default=10,
+                        help="ReduceLROnPlateau patience, in validations")
     parser.add_argument("--loss", choices=["adaptive", "fixed"], default="adaptive")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
@@ -605,6 +642,7 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {} if args.num_modules is None else {"num_modules": args.num_modules}
     model_config = config_from_preset(args.preset, **overrides)
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
+                               plateau_patience=args.patience,
                                loss=args.loss, val_every=args.val_every, seed=args.seed)
     resolutions = tuple(int(r) for r in args.resolutions.split(","))
     cache = Path(args.out) / "cache"

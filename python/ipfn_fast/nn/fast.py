@@ -10,7 +10,8 @@ Every transformation here is exact algebra (up to float rounding) on an eval-mod
 3. ``max_j ReLU(z_j + b) = ReLU(max_j z_j + b)`` (both maps are monotone, also in floating
    point): the bias and ReLU of the second edge layer run on the ``(N, F')`` maximum instead of
    the ``(N, k, F')`` edges.
-4. The ``(N k, F')`` edge tensors are produced and reduced in chunks of points, so the gather,
+4. With one torch thread (how :func:`ipfn_fast.denoise` runs each CPU batch), the
+   ``(N k, F')`` edge tensors are produced and reduced in chunks of points, so the gather,
    the second matmul and the max over ``k`` stay in cache and the full edge tensor is never
    materialised (``32,000 x 512`` floats = 64 MB per patch for the paper's last layer).
 
@@ -153,14 +154,22 @@ class FusedEdgeConv(nn.Module):
         rows = batch * num_points
         edge_max = torch.empty(rows, width, dtype=x.dtype, device=x.device)
         chunk = max(1, self.chunk_bytes // (k * width * x.element_size()))
-        if x.device.type != "cpu":
-            chunk = rows  # GPUs want big kernels; memory is bounded by the caller's batch size.
+        if x.device.type != "cpu" or torch.get_num_threads() > 1:
+            # GPUs want big kernels. With intra-op CPU threads every op ends at a barrier,
+            # and on a shared machine chunking measured 2x slower than one big op (paper
+            # model, 2 threads); memory stays bounded by the caller's batch size.
+            # (denoise runs batches side by side with one thread each: chunked.)
+            chunk = rows
+        # Chunk buffers reused across chunks: no allocator round trip per chunk.
+        edge_buf = torch.empty(min(chunk, rows) * k, width, dtype=x.dtype, device=x.device)
+        product_buf = torch.empty_like(edge_buf)
         for start in range(0, rows, chunk):
             stop = min(rows, start + chunk)
-            edges = neighbour.index_select(0, flat_index[start:stop].reshape(-1))
-            edges = edges.view(stop - start, k, width)
-            edges.add_(center[start:stop].unsqueeze(1)).relu_()
-            product = torch.mm(edges.view(-1, width), self.edge_weight_t)
+            count = (stop - start) * k
+            edges = torch.index_select(neighbour, 0, flat_index[start:stop].reshape(-1),
+                                       out=edge_buf[:count])
+            edges.view(stop - start, k, width).add_(center[start:stop].unsqueeze(1)).relu_()
+            product = torch.mm(edges, self.edge_weight_t, out=product_buf[:count])
             torch.amax(product.view(stop - start, k, width), dim=1, out=edge_max[start:stop])
         edge_max.add_(self.edge_bias).relu_()
         return (node + edge_max).view(batch, num_points, width)

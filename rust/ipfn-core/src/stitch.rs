@@ -1,17 +1,29 @@
 //! Argmax stitching: each point takes its values from the patch where its weight is highest.
 //!
-//! One pass over the `R*P` memberships scatters a packed 64-bit key per point with an atomic
-//! max: high 32 bits = the weight mapped to an order-preserving integer, low 32 bits =
-//! `u32::MAX - (r*P + j)` so that equal weights go to the lowest patch (then column). Max is
-//! commutative, so the result does not depend on the thread count or scheduling. A second
-//! pass gathers each point's row. Time and memory O(N + R*P), never an R x N matrix.
-use std::sync::atomic::{AtomicU64, Ordering};
-
+//! Every membership `(r, j)` gets a packed 64-bit key: high 32 bits = the weight mapped to an
+//! order-preserving integer, low 32 bits = `u32::MAX - (r*P + j)`, so that the largest key of
+//! a point is its highest weight, ties going to the lowest patch (then column). Keys are
+//! unique and max is commutative, so the result does not depend on the thread count,
+//! the chunking or the scheduling.
+//!
+//! Random updates of an N-long key array are bound by memory latency (and atomics would
+//! serialise them), so the memberships are first radix-partitioned by point block
+//! (`2^BLOCK_BITS` points, whose keys fit in L2): pass 1 validates the inputs and counts
+//! memberships per (chunk, block); pass 2 scatters `(key, point within block)` into per-block
+//! buckets; pass 3, parallel over blocks, takes each point's max key in a cache-resident
+//! local array with plain compares and gathers the winning rows. Time and memory
+//! O(N + R*P) (10 bytes per membership of scratch), never an R x N matrix.
 use rayon::prelude::*;
 
 use crate::pool::with_threads;
 use crate::validate::{check_indices, invalid};
 use crate::Result;
+
+/// log2 of the points per block: 64K points = 512 KiB of keys, resident in L2.
+pub const BLOCK_BITS: u32 = 16;
+
+/// Memberships per chunk of the partition passes (at least; fewer chunks for small inputs).
+const MIN_CHUNK: usize = 1 << 16;
 
 /// Order-preserving map of a non-NaN f32 onto u32.
 #[inline(always)]
@@ -24,10 +36,24 @@ fn ordered_bits(w: f32) -> u32 {
     }
 }
 
+#[inline(always)]
+fn key_of(w: f32, flat: usize) -> u64 {
+    ((ordered_bits(w) as u64) << 32) | (u32::MAX - flat as u32) as u64
+}
+
+/// A raw pointer the scatter pass writes through from several threads, each thread into
+/// its own disjoint ranges (see the offsets in [`stitch_blocked`]).
+#[derive(Clone, Copy)]
+struct Scatter<T>(*mut T);
+// SAFETY: only used for writes to disjoint, in-bounds indices (checked by construction).
+unsafe impl<T: Send> Send for Scatter<T> {}
+unsafe impl<T: Send> Sync for Scatter<T> {}
+
 /// Stitch `(R, P, C)` patch values into `(N, C)` point values.
 ///
 /// `patch_indices`, `weights`: `(R, P)`; returns `(values (N*C), owner (N))` where
 /// `owner[i]` is the winning patch of point `i`, or -1 (values row 0) when `i` is in no patch.
+/// Errors on indices outside `0..n_points`, NaN weights and non-finite patch values.
 pub fn stitch(
     patch_indices: &[i64],
     weights: &[f32],
@@ -35,6 +61,29 @@ pub fn stitch(
     shape: (usize, usize, usize),
     n_points: usize,
     num_threads: i64,
+) -> Result<(Vec<f32>, Vec<i64>)> {
+    stitch_blocked(
+        patch_indices,
+        weights,
+        patch_values,
+        shape,
+        n_points,
+        num_threads,
+        std::env::var("STITCH_BITS").ok().and_then(|v| v.parse().ok()).unwrap_or(BLOCK_BITS),
+    )
+}
+
+/// [`stitch`] with `2^block_bits` points per block (`1..=16`); exposed for tests, which use
+/// tiny blocks to exercise the multi-block path on small inputs.
+#[doc(hidden)]
+pub fn stitch_blocked(
+    patch_indices: &[i64],
+    weights: &[f32],
+    patch_values: &[f32],
+    shape: (usize, usize, usize),
+    n_points: usize,
+    num_threads: i64,
+    block_bits: u32,
 ) -> Result<(Vec<f32>, Vec<i64>)> {
     let (r, p, c) = shape;
     if r == 0 || p == 0 || c == 0 {
@@ -56,49 +105,162 @@ pub fn stitch(
     if r * p >= u32::MAX as usize {
         return invalid(format!("at most 2^32 - 2 patch memberships, got {}", r * p));
     }
-    check_indices("patch_indices", patch_indices, n_points)?;
-    if let Some(i) = weights.iter().position(|w| w.is_nan()) {
-        return invalid(format!("weights must not be NaN (flat index {i})"));
+    if !(1..=16).contains(&block_bits) {
+        return invalid(format!("block_bits must be in 1..=16, got {block_bits}"));
     }
-    let mut values = vec![0f32; n_points * c];
-    let mut owner = vec![-1i64; n_points];
     with_threads(num_threads, || {
-        // 0 = no patch: every real key is > 0 because ordered_bits of a non-NaN is > 0.
-        let keys: Vec<AtomicU64> = (0..n_points)
-            .into_par_iter()
-            .map(|_| AtomicU64::new(0))
-            .collect();
-        patch_indices
-            .par_iter()
-            .zip(weights.par_iter())
-            .enumerate()
-            .with_min_len(4096)
-            .for_each(|(flat, (&i, &w))| {
-                let key = ((ordered_bits(w) as u64) << 32) | (u32::MAX - flat as u32) as u64;
-                let slot = &keys[i as usize];
-                // Most memberships lose: a plain load avoids the CAS loop for them.
-                let mut cur = slot.load(Ordering::Relaxed);
-                while key > cur {
-                    match slot.compare_exchange_weak(cur, key, Ordering::Relaxed, Ordering::Relaxed)
+        blocked(
+            patch_indices,
+            weights,
+            patch_values,
+            (r, p, c),
+            n_points,
+            block_bits,
+        )
+    })
+}
+
+fn blocked(
+    idx: &[i64],
+    w: &[f32],
+    vals: &[f32],
+    (_, p, c): (usize, usize, usize),
+    n: usize,
+    bits: u32,
+) -> Result<(Vec<f32>, Vec<i64>)> {
+    let total = idx.len();
+    let block = 1usize << bits;
+    let nb = n.div_ceil(block);
+    let threads = rayon::current_num_threads();
+    let n_chunks = (total / MIN_CHUNK).clamp(1, 4 * threads);
+    let chunk = total.div_ceil(n_chunks);
+    let n_chunks = total.div_ceil(chunk);
+    let range = |k: usize| k * chunk..((k + 1) * chunk).min(total);
+
+    // Pass 1: validate (indices, NaN weights, finite values) and count per (chunk, block).
+    let last = n as u64 - 1;
+    let counted: Vec<(Vec<u32>, bool, bool, bool)> = (0..n_chunks)
+        .into_par_iter()
+        .map(|k| {
+            let rg = range(k);
+            let mut cnt = vec![0u32; nb];
+            let mut bad_idx = false;
+            for &i in &idx[rg.clone()] {
+                bad_idx |= i as u64 > last; // negatives wrap to huge
+                cnt[((i as u64).min(last) >> bits) as usize] += 1;
+            }
+            let nan = w[rg.clone()].iter().fold(false, |a, x| a | x.is_nan());
+            let bad_val = vals[rg.start * c..rg.end * c]
+                .iter()
+                .fold(false, |a, x| a | !x.is_finite());
+            (cnt, bad_idx, nan, bad_val)
+        })
+        .collect();
+    if counted.iter().any(|t| t.1) {
+        check_indices("patch_indices", idx, n)?;
+    }
+    if counted.iter().any(|t| t.2) {
+        let i = w.iter().position(|x| x.is_nan()).unwrap_or(0);
+        return invalid(format!("weights must not contain NaN (flat index {i})"));
+    }
+    if counted.iter().any(|t| t.3) {
+        let i = vals.iter().position(|x| !x.is_finite()).unwrap_or(0);
+        let (m, k) = (i / c, i % c);
+        return invalid(format!(
+            "patch_values must be finite, but entry ({}, {}, {k}) is {}",
+            m / p,
+            m % p,
+            vals[i]
+        ));
+    }
+
+    // Bucket layout: block-major, chunks in order inside a block.
+    let mut starts = vec![0usize; nb + 1];
+    let mut offsets = vec![0usize; n_chunks * nb];
+    let mut at = 0usize;
+    for b in 0..nb {
+        starts[b] = at;
+        for k in 0..n_chunks {
+            offsets[k * nb + b] = at;
+            at += counted[k].0[b] as usize;
+        }
+    }
+    starts[nb] = at;
+    debug_assert_eq!(at, total);
+    drop(counted);
+
+    // Pass 2: scatter (key, point within block) into the buckets.
+    let mut keys: Vec<u64> = Vec::with_capacity(total);
+    let mut locs: Vec<u16> = Vec::with_capacity(total);
+    let (kp, lp) = (Scatter(keys.as_mut_ptr()), Scatter(locs.as_mut_ptr()));
+    let mask = block - 1;
+    offsets.par_chunks_mut(nb).enumerate().for_each(|(k, pos)| {
+        let (kp, lp) = (kp, lp);
+        let rg = range(k);
+        for f in rg.clone() {
+            let i = idx[f] as usize;
+            let slot = &mut pos[i >> bits];
+            // SAFETY: `*slot` runs over this chunk's own range of block `i >> bits`
+            // (offsets above), which lies in 0..total; ranges of chunks are disjoint.
+            unsafe {
+                kp.0.add(*slot).write(key_of(w[f], f));
+                lp.0.add(*slot).write((i & mask) as u16);
+            }
+            *slot += 1;
+        }
+    });
+    // SAFETY: the counts of pass 1 partition 0..total, so pass 2 wrote every entry.
+    unsafe {
+        keys.set_len(total);
+        locs.set_len(total);
+    }
+
+    // Pass 3: per block, max key per point in a local array, then gather the winning rows.
+    let mut values = vec![0f32; n * c];
+    let mut owner = vec![0i64; n];
+    let p32 = p as u32;
+    values
+        .par_chunks_mut(block * c)
+        .zip(owner.par_chunks_mut(block))
+        .enumerate()
+        .for_each_init(
+            || vec![0u64; block],
+            |best, (b, (vrows, own))| {
+                let best = &mut best[..own.len()];
+                best.fill(0); // 0 = no patch: real keys are > 0 (ordered_bits of non-NaN > 0)
+                let rg = starts[b]..starts[b + 1];
+                for (&key, &l) in keys[rg.clone()].iter().zip(&locs[rg]) {
+                    let slot = &mut best[l as usize];
+                    *slot = (*slot).max(key);
+                }
+                // 0 = no patch: owner -1, values row stays 0.
+                if c == 3 {
+                    // The common case, without a memcpy call per row.
+                    let (rows, _) = vrows.as_chunks_mut::<3>();
+                    let (v3, _) = vals.as_chunks::<3>();
+                    for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(rows) {
+                        if key == 0 {
+                            *o = -1;
+                        } else {
+                            let flat = u32::MAX - key as u32;
+                            *o = (flat / p32) as i64;
+                            *row = v3[flat as usize];
+                        }
+                    }
+                } else {
+                    for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(vrows.chunks_mut(c))
                     {
-                        Ok(_) => break,
-                        Err(now) => cur = now,
+                        if key == 0 {
+                            *o = -1;
+                        } else {
+                            let flat = u32::MAX - key as u32;
+                            *o = (flat / p32) as i64;
+                            let f = flat as usize * c;
+                            row.copy_from_slice(&vals[f..f + c]);
+                        }
                     }
                 }
-            });
-        values
-            .par_chunks_mut(c)
-            .zip(owner.par_iter_mut())
-            .zip(keys.par_iter())
-            .with_min_len(1024)
-            .for_each(|((row, own), key)| {
-                let key = key.load(Ordering::Relaxed);
-                if key != 0 {
-                    let flat = (u32::MAX - key as u32) as usize;
-                    *own = (flat / p) as i64;
-                    row.copy_from_slice(&patch_values[flat * c..(flat + 1) * c]);
-                }
-            });
-    });
+            },
+        );
     Ok((values, owner))
 }

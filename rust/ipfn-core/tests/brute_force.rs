@@ -3,7 +3,7 @@
 use ipfn_core::fps::{farthest_point_sampling, fps_brute};
 use ipfn_core::kdtree::{sq_dist, KdTree};
 use ipfn_core::knn::{batched_knn, build_patches, knn, knn_brute, nearest};
-use ipfn_core::stitch::stitch;
+use ipfn_core::stitch::{stitch, stitch_blocked};
 use ipfn_core::weights::patch_weights;
 use proptest::prelude::*;
 
@@ -119,6 +119,12 @@ proptest! {
         let (out1, owner1) = stitch(&idx, &w, &vals, (r, p, 2), n, 1).unwrap();
         prop_assert_eq!(&out, &out1);
         prop_assert_eq!(&owner, &owner1);
+        // Tiny blocks: the multi-block partition path on small inputs, every thread count.
+        for (bits, threads) in [(1, 1), (2, 2), (3, 3), (5, 2)] {
+            let (outb, ownerb) = stitch_blocked(&idx, &w, &vals, (r, p, 2), n, threads, bits).unwrap();
+            prop_assert_eq!(&outb, &out);
+            prop_assert_eq!(&ownerb, &owner);
+        }
         for i in 0..n {
             let mut best: Option<(f32, usize)> = None;
             for flat in 0..r * p {
@@ -160,6 +166,10 @@ fn bad_arguments_are_errors() {
     assert!(build_patches(&tree, &pts, &[0], 3, 1).is_err());
     assert!(stitch(&[5], &[1.0], &[1.0], (1, 1, 1), 2, 1).is_err());
     assert!(stitch(&[0], &[f32::NAN], &[1.0], (1, 1, 1), 2, 1).is_err());
+    assert!(stitch(&[-1], &[1.0], &[1.0], (1, 1, 1), 2, 1).is_err());
+    assert!(stitch(&[0], &[1.0], &[f32::INFINITY], (1, 1, 1), 2, 1).is_err());
+    assert!(stitch(&[0, 1], &[1.0, 1.0], &[1.0, f32::NAN], (1, 2, 1), 2, 2).is_err());
+    assert!(stitch_blocked(&[0], &[1.0], &[1.0], (1, 1, 1), 2, 1, 17).is_err());
     assert!(patch_weights(&[-1.0], 1, 0.3, 1).is_err());
     assert!(batched_knn(&[0.0; 6], (1, 2, 3), 2, true, 1).is_err());
 }
@@ -185,5 +195,44 @@ fn large_k_patch_query() {
     for m in 0..5 {
         let (_, bd) = knn_brute(&pts, &pts[m], 1000);
         assert_eq!(&d[m * 1000..(m + 1) * 1000], &bd[..]);
+    }
+}
+
+/// Several partition chunks (more than 2^16 memberships) and blocks, against a serial scan.
+#[test]
+fn stitch_many_chunks_matches_scan() {
+    let (n, r, p, c) = (5000usize, 300usize, 500usize, 3usize);
+    let mut s = 7u64;
+    let mut next = || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 33) as usize
+    };
+    // Leave the top points uncovered so that owner -1 appears too.
+    let idx: Vec<i64> = (0..r * p).map(|_| (next() % (n - 100)) as i64).collect();
+    let w: Vec<f32> = (0..r * p)
+        .map(|_| (next() % 8) as f32 * 0.125 - 0.5)
+        .collect();
+    let vals: Vec<f32> = (0..r * p * c).map(|_| next() as f32).collect();
+    let mut best: Vec<Option<(f32, usize)>> = vec![None; n];
+    for flat in 0..r * p {
+        let b = &mut best[idx[flat] as usize];
+        if b.is_none_or(|(bw, _)| w[flat] > bw) {
+            *b = Some((w[flat], flat));
+        }
+    }
+    let mut expect_v = vec![0f32; n * c];
+    let mut expect_o = vec![-1i64; n];
+    for (i, b) in best.iter().enumerate() {
+        if let Some((_, flat)) = *b {
+            expect_o[i] = (flat / p) as i64;
+            expect_v[i * c..(i + 1) * c].copy_from_slice(&vals[flat * c..(flat + 1) * c]);
+        }
+    }
+    for (bits, threads) in [(16, 1), (16, 2), (4, 1), (4, 3), (9, 2)] {
+        let (v, o) = stitch_blocked(&idx, &w, &vals, (r, p, c), n, threads, bits).unwrap();
+        assert_eq!(o, expect_o, "bits {bits} threads {threads}");
+        assert_eq!(v, expect_v, "bits {bits} threads {threads}");
     }
 }
