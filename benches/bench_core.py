@@ -203,6 +203,18 @@ _RSS_CHILD = """
 import gc, resource, sys
 import numpy as np
 import ipfn_fast
+
+
+def peak():
+    # VmHWM (Linux) is reset by clear_refs; ru_maxrss also keeps the peak of the process
+    # image before exec (the forked parent's RSS), so it is only the fallback.
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(x.split()[1]) for x in f if x.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 d = sys.argv[1]
 idx, w, vals = (np.load(f"{d}/{k}.npy") for k in ("idx", "w", "vals"))
 gc.collect()
@@ -211,10 +223,9 @@ try:  # np.load's temporary copies raised the peak: reset it to the current RSS 
         f.write("5")
 except OSError:
     pass
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+before = peak()
 out = ipfn_fast.stitch(idx, w, vals, int(sys.argv[2]))
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print((after - before) * 1024)
+print((peak() - before) * 1024)
 """
 
 
@@ -223,7 +234,7 @@ def stitch_peak_rss(idx: np.ndarray, w: np.ndarray, vals: np.ndarray, n: int) ->
 
     In this process freed heap is reused (the timing runs already grew it), so the delta
     would read 0; a fresh interpreter that only loads the inputs sees the call's real peak
-    (ru_maxrss after - before, the peak reset after loading; the output arrays count).
+    (peak RSS after - before, the peak reset after loading; the output arrays count).
     """
     import subprocess
     import tempfile

@@ -22,10 +22,11 @@ import time
 import ipfn_fast
 import numpy as np
 import torch
+from _paths import SHARED
 from ipfn_fast.nn import IterativePFN, config_from_preset
 from ipfn_fast.nn.fast import FusedEdgeConv
 
-MESH = "/work/shared/data/meshes/fertility.obj"
+MESH = f"{SHARED}/data/meshes/fertility.obj"
 
 
 def median_time(fn, repeats: int, warmup: int = 1) -> float:

@@ -20,6 +20,7 @@ import time
 import ipfn_fast
 import numpy as np
 import torch
+from _paths import SHARED
 from ipfn_fast import pipeline
 from ipfn_fast.nn import IterativePFN, config_from_preset
 
@@ -30,7 +31,7 @@ def sampled_cloud(n: int, seed: int = 0) -> np.ndarray:
     try:
         import trimesh
 
-        mesh = trimesh.load("/work/shared/data/meshes/fertility.obj", force="mesh")
+        mesh = trimesh.load(f"{SHARED}/data/meshes/fertility.obj", force="mesh")
         pts = np.asarray(trimesh.sample.sample_surface(mesh, n, seed=seed)[0], dtype=np.float64)
     except Exception:  # noqa: BLE001 - any missing file or package: fall back to synthetic
         u, v = rng.uniform(0, 2 * np.pi, (2, n))

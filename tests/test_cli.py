@@ -7,10 +7,11 @@ import sys
 
 import numpy as np
 import pytest
+from _paths import SHARED
 from ipfn_fast import cli
 from ipfn_fast.io import PointCloud, read_points, write_points
 
-MESHES = "/work/shared/data/meshes"
+MESHES = f"{SHARED}/data/meshes"
 
 
 def fake_denoise(points, **kwargs):
@@ -110,11 +111,11 @@ def test_denoise_example(tmp_path, fake, capsys):
 
 
 def test_info(capsys):
-    assert cli.main(["info", "/work/shared/data/real/table_scene_mug_stereo_textured.pcd"]) == 0
+    assert cli.main(["info", f"{SHARED}/data/real/table_scene_mug_stereo_textured.pcd"]) == 0
     out = capsys.readouterr().out
     assert "points:     307200" in out and "finite:     209280" in out
     assert "rgba: uint32" in out and "WIDTH 640 HEIGHT 480" in out
-    assert cli.main(["info", "/work/shared/data/real/simple.las"]) == 0
+    assert cli.main(["info", f"{SHARED}/data/real/simple.las"]) == 0
     out = capsys.readouterr().out
     assert "gps_time: float64" in out and "point format 3" in out
 
@@ -171,9 +172,9 @@ def test_train_forwards_arguments(monkeypatch):
 def test_console_script():
     exe = shutil.which("ipfn-fast")
     assert exe is not None, "console script not installed (pip install -e .)"
-    ok = subprocess.run([exe, "info", "/work/shared/data/real/car6.pcd"],
+    ok = subprocess.run([exe, "info", f"{SHARED}/data/real/car6.pcd"],
                         check=False, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert ok.returncode == 0 and "points:     10031" in ok.stdout
-    bad = subprocess.run([exe, "info", "/work/shared/data/real/missing.pcd"],
+    bad = subprocess.run([exe, "info", f"{SHARED}/data/real/missing.pcd"],
                          check=False, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "missing.pcd" in bad.stderr

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from _paths import SHARED
 from ipfn_fast import _reference, pipeline
 from ipfn_fast.nn import IterativePFN, config_from_preset
 
-MESH = "/work/shared/data/meshes/fertility.obj"
+MESH = f"{SHARED}/data/meshes/fertility.obj"
 PATCH = 200  # small patches keep the tests fast; the pipeline is size-generic
 
 

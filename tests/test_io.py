@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _paths import SHARED
 from ipfn_fast.io import (
     PointCloud,
     PointCloudFileError,
@@ -15,7 +16,7 @@ from ipfn_fast.io import (
 )
 
 PCD_XYZ = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
-REAL = sorted(Path("/work/shared/data/real").iterdir())
+REAL = sorted(Path(f"{SHARED}/data/real").iterdir())
 
 
 def assert_same(a: PointCloud, b: PointCloud):
@@ -56,13 +57,13 @@ def test_real_file_round_trip(path, tmp_path):
 
 
 def test_organized_pcd_keeps_nan_holes():
-    cloud = read_points("/work/shared/data/real/office1.pcd")
+    cloud = read_points(f"{SHARED}/data/real/office1.pcd")
     assert len(cloud) == 640 * 480
     assert (~np.isfinite(cloud.xyz).all(1)).sum() == 307200 - 254456
 
 
 def test_las_moved_points_keep_precision(tmp_path):
-    cloud = read_points("/work/shared/data/real/vegetation_1_3.las")
+    cloud = read_points(f"{SHARED}/data/real/vegetation_1_3.las")
     moved = cloud.with_xyz(cloud.xyz + 0.25)  # a multiple of the 0.001 scale
     write_points(tmp_path / "m.las", moved)
     back = read_points(tmp_path / "m.las")
@@ -203,7 +204,7 @@ def test_bad_files_raise_clear_errors(tmp_path, name, content, message):
         path = tmp_path / name
         np.save(path, np.arange(10.0))
     elif name == "trunc.laz":
-        raw = Path("/work/shared/data/real/autzen_trim.laz").read_bytes()
+        raw = Path(f"{SHARED}/data/real/autzen_trim.laz").read_bytes()
         path = _write(tmp_path, name, raw[: len(raw) // 3])
     else:
         path = _write(tmp_path, name, content)
@@ -214,7 +215,7 @@ def test_bad_files_raise_clear_errors(tmp_path, name, content, message):
 
 
 def test_truncated_compressed_pcd(tmp_path):
-    raw = Path("/work/shared/data/real/car6.pcd").read_bytes()
+    raw = Path(f"{SHARED}/data/real/car6.pcd").read_bytes()
     # PCL pads the file after the compressed block, so cut well into the block itself.
     path = _write(tmp_path, "cut.pcd", raw[: len(raw) // 2])
     with pytest.raises(PointCloudFileError, match="cut.pcd: truncated"):

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from _paths import SHARED
 from ipfn_fast import ops
 from ipfn_fast.nn import PRESETS, DynamicEdgeConv, IterativePFN, ModelConfig, config_from_preset
 from ipfn_fast.nn.fast import FastIterativePFN, fast_graph, fold_batch_norm
 from ipfn_fast.nn.layers import knn_graph
 
-MESH = "/work/shared/data/meshes/fertility.obj"
+MESH = f"{SHARED}/data/meshes/fertility.obj"
 
 
 def randomize_batch_norm(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:

@@ -470,3 +470,11 @@ def test_select_k_smallest_matches_torch_topk_graph():
 def test_select_k_smallest_bad_input(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_patch_weights_tiny_radius_does_not_underflow():
+    # A subnormal radius once underflowed to weight 0 (found by hypothesis).
+    d = np.array([[0.0, 1e-45, 1e-45]], dtype=np.float32)
+    w = ipfn_fast.patch_weights(d, support=1.0)
+    np.testing.assert_allclose(w, ref.patch_weights_naive(d, 1.0), rtol=1e-5)
+    assert w[0, 0] == 1.0 and 0.3 < w[0, 1] < 0.4

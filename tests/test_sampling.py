@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 import trimesh
+from _paths import SHARED
 from ipfn_fast.metrics import point_to_mesh_pointwise
 from ipfn_fast.sampling import load_mesh, poisson_disk_sample, sample_surface_uniform
 from scipy.spatial import cKDTree
 
-MESHES = "/work/shared/data/meshes"
+MESHES = f"{SHARED}/data/meshes"
 
 
 @pytest.fixture(scope="module")

@@ -34,8 +34,14 @@ from ipfn_fast import ops
 from ipfn_fast.nn import IterativePFN, ModelConfig, config_from_preset
 
 __all__ = [
-    "TrainConfig", "CloudBank", "PatchSampler", "adaptive_loss", "Trainer", "main",
-    "target_sigmas", "export_checkpoint",
+    "CloudBank",
+    "PatchSampler",
+    "TrainConfig",
+    "Trainer",
+    "adaptive_loss",
+    "export_checkpoint",
+    "main",
+    "target_sigmas",
 ]
 
 # Purposes of the seeded generators: keeps the streams independent of each other.
@@ -253,7 +259,7 @@ class PatchSampler:
         rng = _rng(cfg.seed, _RNG_PATCH, index)
         n_points = len(inst.noisy)
         patch_size = min(cfg.patch_size, n_points)
-        clean_size = min(int(round(1.2 * patch_size)), n_points)
+        clean_size = min(round(1.2 * patch_size), n_points)
         seed_point = inst.noisy[rng.integers(n_points)][None, :]
         idx, sq = inst.noisy_tree.query(seed_point, patch_size)
         cidx, _ = inst.clean_tree.query(seed_point, clean_size)
@@ -314,8 +320,10 @@ def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch
     per_module = []
     for x_t, sigma_t in zip(outputs, sigmas):
         if np.any(sigma_t > 0):
-            xi = torch.from_numpy(rng.standard_normal(clean.shape).astype(np.float32))
-            target = clean + torch.from_numpy(sigma_t.astype(np.float32))[:, None, None] * xi
+            # Drawn on the CPU from the seeded generator: the same targets on every device.
+            xi = torch.from_numpy(rng.standard_normal(clean.shape).astype(np.float32)).to(clean.device)
+            sigma = torch.from_numpy(sigma_t.astype(np.float32)).to(clean.device)
+            target = clean + sigma[:, None, None] * xi
         else:
             target = clean
         matched = _nearest_in_batch(previous, target)
@@ -348,7 +356,7 @@ def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
         meta["state"][str(pid)] = {}
         for key, value in pstate.items():
             if torch.is_tensor(value):
-                tensors[f"optim.{pid}.{key}"] = value.detach().clone().contiguous()
+                tensors[f"optim.{pid}.{key}"] = value.detach().cpu().contiguous()
                 meta["state"][str(pid)][key] = "__tensor__"
             else:
                 meta["state"][str(pid)][key] = value
@@ -386,12 +394,14 @@ class Trainer:
 
     def __init__(self, model_config: ModelConfig, train_config: TrainConfig, bank: CloudBank,
                  run_dir: str | Path, val_clouds: list[np.ndarray] | None = None,
-                 val_names: list[str] | None = None):
+                 val_names: list[str] | None = None, device: str | torch.device | None = None):
         self.model_config = model_config
         self.config = train_config
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(train_config.seed)
+        # Patches are built on the CPU (Rust core); the network and the loss run on `device`.
+        self.device = torch.device(device or "cpu")
         self.model = IterativePFN(model_config)
         if train_config.identity_start:
             with torch.no_grad():
@@ -399,6 +409,7 @@ class Trainer:
                     last = [m for m in module.decoder if isinstance(m, torch.nn.Linear)][-1]
                     last.weight.zero_()
                     last.bias.zero_()
+        self.model.to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train_config.lr)
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, mode="min", factor=train_config.plateau_factor,
@@ -414,6 +425,7 @@ class Trainer:
     def train_step(self) -> tuple[float, list[float]]:
         self.model.train()
         noisy, clean, weights, sigma0 = self.sampler.batch(self.step)
+        noisy, clean, weights = (t.to(self.device, non_blocking=True) for t in (noisy, clean, weights))
         outputs = self.model(noisy, return_all=True)
         rng = _rng(self.config.seed, _RNG_TARGET, self.step)
         loss, per_module = adaptive_loss(outputs, noisy, clean, weights, sigma0, rng, self.config.loss)
@@ -434,13 +446,13 @@ class Trainer:
         for i, clean in enumerate(self.val_clouds):
             rng = _rng(self.config.seed, _RNG_VAL, i)
             noisy = (clean + rng.normal(0, self.config.val_noise, size=clean.shape)).astype(np.float32)
-            filtered = denoise(noisy, model=self.model, device="cpu")
+            filtered = denoise(noisy, model=self.model, device=self.device)
             scores.append(chamfer(filtered, clean))
         return float(np.mean(scores))
 
     # -- checkpoints ---------------------------------------------------------------------
     def save(self, name: str = "checkpoint") -> Path:
-        tensors = {f"model.{k}": v.detach().clone().contiguous() for k, v in self.model.state_dict().items()}
+        tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
         opt_tensors, opt_meta = _flatten_optimizer(self.optimizer.state_dict())
         tensors.update(opt_tensors)
         meta = {
@@ -472,7 +484,7 @@ class Trainer:
         if saved_config != self.model_config:
             raise ValueError(f"checkpoint {weights_path} has model config {saved_config}, "
                              f"not the requested {self.model_config}")
-        tensors = load_file(str(weights_path))
+        tensors = load_file(str(weights_path), device=str(self.device))
         self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         self.optimizer.load_state_dict(_unflatten_optimizer(
             {k: v for k, v in tensors.items() if k.startswith("optim.")}, meta["optimizer"]))
@@ -624,6 +636,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--export", default=None, help="write final weights here (.safetensors)")
     parser.add_argument("--no-progress", action="store_true")
@@ -651,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
         if val_sources else None
     trainer = Trainer(model_config, train_config, bank, args.out,
                       val_clouds=val_bank.clouds if val_bank else None,
-                      val_names=val_bank.names if val_bank else None)
+                      val_names=val_bank.names if val_bank else None, device=args.device)
     resumed = trainer.load()
     print(f"{'resumed at step ' + str(trainer.step) if resumed else 'new run'}: "
           f"{len(bank.clouds)} training clouds from {len(sources)} sources, "

@@ -274,7 +274,11 @@ pub fn select_k_smallest(
             .for_each_init(
                 || Vec::with_capacity(k + 1),
                 |buf: &mut Vec<(f32, u32)>, (row_id, (out_row, row))| {
-                    let skip = if exclude_diagonal { row_id % n } else { usize::MAX };
+                    let skip = if exclude_diagonal {
+                        row_id % n
+                    } else {
+                        usize::MAX
+                    };
                     select_row(row, k, skip, buf);
                     for (o, &(_, j)) in out_row.iter_mut().zip(buf.iter()) {
                         *o = j as i64;

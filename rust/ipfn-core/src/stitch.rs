@@ -11,7 +11,8 @@
 //! (`2^BLOCK_BITS` points, whose keys fit in L2): pass 1 validates the inputs and counts
 //! memberships per (chunk, block); pass 2 scatters `(key, point within block)` into per-block
 //! buckets; pass 3, parallel over blocks, takes each point's max key in a cache-resident
-//! local array with plain compares and gathers the winning rows. Time and memory
+//! local array with plain compares and gathers the winning rows. When all N keys fit in one
+//! block, pass 3 reads the memberships directly (no partition). Time and memory
 //! O(N + R*P) (10 bytes per membership of scratch), never an R x N matrix.
 use rayon::prelude::*;
 
@@ -69,7 +70,7 @@ pub fn stitch(
         shape,
         n_points,
         num_threads,
-        std::env::var("STITCH_BITS").ok().and_then(|v| v.parse().ok()).unwrap_or(BLOCK_BITS),
+        BLOCK_BITS,
     )
 }
 
@@ -174,6 +175,21 @@ fn blocked(
         ));
     }
 
+    let p32 = p as u32;
+    if nb == 1 {
+        // All keys fit in one block: no partition, one direct pass (the small-N case).
+        drop(counted);
+        let mut best = vec![0u64; n];
+        for (f, (&i, &wf)) in idx.iter().zip(w).enumerate() {
+            let slot = &mut best[i as usize];
+            *slot = (*slot).max(key_of(wf, f));
+        }
+        let mut values = vec![0f32; n * c];
+        let mut owner = vec![0i64; n];
+        gather(&best, &mut owner, &mut values, vals, c, p32);
+        return Ok((values, owner));
+    }
+
     // Bucket layout: block-major, chunks in order inside a block.
     let mut starts = vec![0usize; nb + 1];
     let mut offsets = vec![0usize; n_chunks * nb];
@@ -218,7 +234,6 @@ fn blocked(
     // Pass 3: per block, max key per point in a local array, then gather the winning rows.
     let mut values = vec![0f32; n * c];
     let mut owner = vec![0i64; n];
-    let p32 = p as u32;
     values
         .par_chunks_mut(block * c)
         .zip(owner.par_chunks_mut(block))
@@ -233,34 +248,38 @@ fn blocked(
                     let slot = &mut best[l as usize];
                     *slot = (*slot).max(key);
                 }
-                // 0 = no patch: owner -1, values row stays 0.
-                if c == 3 {
-                    // The common case, without a memcpy call per row.
-                    let (rows, _) = vrows.as_chunks_mut::<3>();
-                    let (v3, _) = vals.as_chunks::<3>();
-                    for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(rows) {
-                        if key == 0 {
-                            *o = -1;
-                        } else {
-                            let flat = u32::MAX - key as u32;
-                            *o = (flat / p32) as i64;
-                            *row = v3[flat as usize];
-                        }
-                    }
-                } else {
-                    for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(vrows.chunks_mut(c))
-                    {
-                        if key == 0 {
-                            *o = -1;
-                        } else {
-                            let flat = u32::MAX - key as u32;
-                            *o = (flat / p32) as i64;
-                            let f = flat as usize * c;
-                            row.copy_from_slice(&vals[f..f + c]);
-                        }
-                    }
-                }
+                gather(best, own, vrows, vals, c, p32);
             },
         );
     Ok((values, owner))
+}
+
+/// Write each point's owner and values row from its best key (0 = in no patch).
+fn gather(best: &[u64], own: &mut [i64], vrows: &mut [f32], vals: &[f32], c: usize, p32: u32) {
+    // 0 = no patch: owner -1, values row stays 0.
+    if c == 3 {
+        // The common case, without a memcpy call per row.
+        let (rows, _) = vrows.as_chunks_mut::<3>();
+        let (v3, _) = vals.as_chunks::<3>();
+        for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(rows) {
+            if key == 0 {
+                *o = -1;
+            } else {
+                let flat = u32::MAX - key as u32;
+                *o = (flat / p32) as i64;
+                *row = v3[flat as usize];
+            }
+        }
+    } else {
+        for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(vrows.chunks_mut(c)) {
+            if key == 0 {
+                *o = -1;
+            } else {
+                let flat = u32::MAX - key as u32;
+                *o = (flat / p32) as i64;
+                let f = flat as usize * c;
+                row.copy_from_slice(&vals[f..f + c]);
+            }
+        }
+    }
 }

@@ -42,9 +42,11 @@ pub fn patch_weights(
                     w.fill(1.0);
                     return;
                 }
-                let inv = 1.0 / (support * support * r2);
+                // f64: with a tiny (e.g. subnormal) radius, support^2 * r^2 underflows in f32
+                // and every weight would become 0 or NaN.
+                let inv = 1.0 / (f64::from(support) * f64::from(support) * f64::from(r2));
                 for (wi, &di) in w.iter_mut().zip(d) {
-                    *wi = (-di * inv).exp();
+                    *wi = (-f64::from(di) * inv).exp() as f32;
                 }
             });
     });
