@@ -26,6 +26,17 @@ pub const BLOCK_BITS: u32 = 16;
 /// Memberships per chunk of the partition passes (at least; fewer chunks for small inputs).
 const MIN_CHUNK: usize = 1 << 16;
 
+/// Up to this many points, [`stitch`] keeps one N-long key array (8 bytes a point, resident
+/// in a server's last-level cache) and updates it directly: one pass over the memberships,
+/// no partition. Larger clouds take the blocked path.
+pub const DIRECT_MAX_POINTS: usize = 1 << 22;
+
+/// Memberships per part of the direct path (at least): each part (one per thread at most)
+/// has its own key array, merged by max at the end. Large, since the extra arrays and the
+/// merge cost more than a second thread gains on a loaded 2-core machine (W4 at 1M points,
+/// 6M memberships: ~96 ms with one part, ~117-132 ms with two).
+const MIN_PART: usize = 1 << 23;
+
 /// Order-preserving map of a non-NaN f32 onto u32.
 #[inline(always)]
 fn ordered_bits(w: f32) -> u32 {
@@ -40,6 +51,21 @@ fn ordered_bits(w: f32) -> u32 {
 #[inline(always)]
 fn key_of(w: f32, flat: usize) -> u64 {
     ((ordered_bits(w) as u64) << 32) | (u32::MAX - flat as u32) as u64
+}
+
+/// How far ahead (in memberships or points) the random accesses are prefetched.
+const AHEAD: usize = 24;
+
+/// Hint the cache to load the line at `ptr`; never faults, whatever the address.
+#[inline(always)]
+fn prefetch<T>(ptr: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch has no architectural effect and never faults.
+    unsafe {
+        core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(ptr.cast())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = ptr;
 }
 
 /// A raw pointer the scatter pass writes through from several threads, each thread into
@@ -63,6 +89,11 @@ pub fn stitch(
     n_points: usize,
     num_threads: i64,
 ) -> Result<(Vec<f32>, Vec<i64>)> {
+    let bits = if n_points <= DIRECT_MAX_POINTS {
+        0
+    } else {
+        BLOCK_BITS
+    };
     stitch_blocked(
         patch_indices,
         weights,
@@ -70,12 +101,13 @@ pub fn stitch(
         shape,
         n_points,
         num_threads,
-        BLOCK_BITS,
+        bits,
     )
 }
 
-/// [`stitch`] with `2^block_bits` points per block (`1..=16`); exposed for tests, which use
-/// tiny blocks to exercise the multi-block path on small inputs.
+/// [`stitch`] with `2^block_bits` points per block (`1..=16`), or the direct path with
+/// `block_bits = 0`; exposed for tests, which use tiny blocks to exercise the multi-block
+/// path on small inputs.
 #[doc(hidden)]
 pub fn stitch_blocked(
     patch_indices: &[i64],
@@ -86,7 +118,66 @@ pub fn stitch_blocked(
     num_threads: i64,
     block_bits: u32,
 ) -> Result<(Vec<f32>, Vec<i64>)> {
+    check_args(patch_indices, weights, patch_values, shape, n_points)?;
     let (r, p, c) = shape;
+    if block_bits > 16 {
+        return invalid(format!("block_bits must be in 0..=16, got {block_bits}"));
+    }
+    with_threads(num_threads, || {
+        if block_bits == 0 {
+            return direct(
+                patch_indices,
+                weights,
+                patch_values,
+                (r, p, c),
+                n_points,
+                MIN_PART,
+            );
+        }
+        blocked(
+            patch_indices,
+            weights,
+            patch_values,
+            (r, p, c),
+            n_points,
+            block_bits,
+        )
+    })
+}
+
+/// The direct path with at least `min_part` (>= 1) memberships per part, one part per thread
+/// at most; exposed for tests, which use tiny parts to exercise the merge of the parts.
+#[doc(hidden)]
+pub fn stitch_direct_parts(
+    patch_indices: &[i64],
+    weights: &[f32],
+    patch_values: &[f32],
+    shape: (usize, usize, usize),
+    n_points: usize,
+    num_threads: i64,
+    min_part: usize,
+) -> Result<(Vec<f32>, Vec<i64>)> {
+    check_args(patch_indices, weights, patch_values, shape, n_points)?;
+    with_threads(num_threads, || {
+        direct(
+            patch_indices,
+            weights,
+            patch_values,
+            shape,
+            n_points,
+            min_part.max(1),
+        )
+    })
+}
+
+/// The shape checks shared by every path.
+fn check_args(
+    patch_indices: &[i64],
+    weights: &[f32],
+    patch_values: &[f32],
+    (r, p, c): (usize, usize, usize),
+    n_points: usize,
+) -> Result<()> {
     if r == 0 || p == 0 || c == 0 {
         return invalid(format!(
             "patch_values must be a non-empty (R, P, C) array, got ({r}, {p}, {c})"
@@ -106,19 +197,110 @@ pub fn stitch_blocked(
     if r * p >= u32::MAX as usize {
         return invalid(format!("at most 2^32 - 2 patch memberships, got {}", r * p));
     }
-    if !(1..=16).contains(&block_bits) {
-        return invalid(format!("block_bits must be in 1..=16, got {block_bits}"));
+    Ok(())
+}
+
+/// The validation error of the first bad entry, checked in the order indices, weights, values.
+fn report(
+    idx: &[i64],
+    w: &[f32],
+    vals: &[f32],
+    n: usize,
+    p: usize,
+    c: usize,
+    bad: [bool; 3],
+) -> Result<()> {
+    if bad[0] {
+        check_indices("patch_indices", idx, n)?;
     }
-    with_threads(num_threads, || {
-        blocked(
-            patch_indices,
-            weights,
-            patch_values,
-            (r, p, c),
-            n_points,
-            block_bits,
-        )
-    })
+    if bad[1] {
+        let i = w.iter().position(|x| x.is_nan()).unwrap_or(0);
+        return invalid(format!("weights must not contain NaN (flat index {i})"));
+    }
+    if bad[2] {
+        let i = vals.iter().position(|x| !x.is_finite()).unwrap_or(0);
+        let (m, k) = (i / c, i % c);
+        return invalid(format!(
+            "patch_values must be finite, but entry ({}, {}, {k}) is {}",
+            m / p,
+            m % p,
+            vals[i]
+        ));
+    }
+    Ok(())
+}
+
+/// One pass over the memberships into N-long key arrays (one per part), fused with the
+/// validation; then max over the parts and the row gather, parallel over point blocks.
+fn direct(
+    idx: &[i64],
+    w: &[f32],
+    vals: &[f32],
+    (_, p, c): (usize, usize, usize),
+    n: usize,
+    min_part: usize,
+) -> Result<(Vec<f32>, Vec<i64>)> {
+    let total = idx.len();
+    let parts = (total / min_part).clamp(1, rayon::current_num_threads());
+    let part = total.div_ceil(parts);
+    let last = n as u64 - 1;
+    let scanned: Vec<(Vec<u64>, [bool; 3])> = (0..parts)
+        .into_par_iter()
+        .map(|k| {
+            let rg = k * part..((k + 1) * part).min(total);
+            let mut best = vec![0u64; n];
+            let (mut bad_idx, mut nan) = (false, false);
+            let ahead = rg.end.saturating_sub(AHEAD).max(rg.start);
+            for f in rg.clone() {
+                if f < ahead {
+                    let j = (idx[f + AHEAD] as u64).min(last) as usize;
+                    prefetch(best.as_ptr().wrapping_add(j));
+                }
+                let (i, wf) = (idx[f], w[f]);
+                bad_idx |= i as u64 > last; // negatives wrap to huge
+                nan |= wf.is_nan();
+                let slot = &mut best[(i as u64).min(last) as usize];
+                *slot = (*slot).max(key_of(wf, f));
+            }
+            let bad_val = vals[rg.start * c..rg.end * c]
+                .iter()
+                .fold(false, |a, x| a | !x.is_finite());
+            (best, [bad_idx, nan, bad_val])
+        })
+        .collect();
+    let mut bad = [false; 3];
+    for (_, b) in &scanned {
+        for (x, y) in bad.iter_mut().zip(b) {
+            *x |= *y;
+        }
+    }
+    report(idx, w, vals, n, p, c, bad)?;
+    let p32 = p as u32;
+    let mut values = vec![0f32; n * c];
+    let mut owner = vec![0i64; n];
+    let block = 1usize << BLOCK_BITS;
+    values
+        .par_chunks_mut(block * c)
+        .zip(owner.par_chunks_mut(block))
+        .enumerate()
+        .for_each_init(
+            || vec![0u64; if parts > 1 { block } else { 0 }],
+            |merged, (b, (vrows, own))| {
+                let pts = b * block..b * block + own.len();
+                if parts == 1 {
+                    return gather(&scanned[0].0[pts], own, vrows, vals, c, p32);
+                }
+                let merged = &mut merged[..own.len()];
+                merged.copy_from_slice(&scanned[0].0[pts.clone()]);
+                for (other, _) in &scanned[1..] {
+                    for (m, &o) in merged.iter_mut().zip(&other[pts.clone()]) {
+                        *m = (*m).max(o);
+                    }
+                }
+                gather(merged, own, vrows, vals, c, p32);
+            },
+        );
+    Ok((values, owner))
 }
 
 fn blocked(
@@ -261,7 +443,11 @@ fn gather(best: &[u64], own: &mut [i64], vrows: &mut [f32], vals: &[f32], c: usi
         // The common case, without a memcpy call per row.
         let (rows, _) = vrows.as_chunks_mut::<3>();
         let (v3, _) = vals.as_chunks::<3>();
-        for ((&key, o), row) in best.iter().zip(own.iter_mut()).zip(rows) {
+        for (i, ((&key, o), row)) in best.iter().zip(own.iter_mut()).zip(rows).enumerate() {
+            if let Some(&k) = best.get(i + AHEAD) {
+                let flat = (u32::MAX - k as u32) as usize;
+                prefetch(v3.as_ptr().wrapping_add(flat));
+            }
             if key == 0 {
                 *o = -1;
             } else {

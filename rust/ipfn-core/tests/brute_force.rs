@@ -3,7 +3,7 @@
 use ipfn_core::fps::{farthest_point_sampling, fps_brute};
 use ipfn_core::kdtree::{sq_dist, KdTree};
 use ipfn_core::knn::{batched_knn, build_patches, knn, knn_brute, nearest};
-use ipfn_core::stitch::{stitch, stitch_blocked};
+use ipfn_core::stitch::{stitch, stitch_blocked, stitch_direct_parts};
 use ipfn_core::weights::patch_weights;
 use proptest::prelude::*;
 
@@ -125,6 +125,15 @@ proptest! {
             prop_assert_eq!(&outb, &out);
             prop_assert_eq!(&ownerb, &owner);
         }
+        // The direct path (bits 0) and its per-thread parts merged by max.
+        let (outd, ownerd) = stitch_blocked(&idx, &w, &vals, (r, p, 2), n, 2, 0).unwrap();
+        prop_assert_eq!(&outd, &out);
+        prop_assert_eq!(&ownerd, &owner);
+        for (min_part, threads) in [(1, 2), (1, 3), (2, 2)] {
+            let (outp, ownerp) = stitch_direct_parts(&idx, &w, &vals, (r, p, 2), n, threads, min_part).unwrap();
+            prop_assert_eq!(&outp, &out);
+            prop_assert_eq!(&ownerp, &owner);
+        }
         for i in 0..n {
             let mut best: Option<(f32, usize)> = None;
             for flat in 0..r * p {
@@ -169,6 +178,10 @@ fn bad_arguments_are_errors() {
     assert!(stitch(&[-1], &[1.0], &[1.0], (1, 1, 1), 2, 1).is_err());
     assert!(stitch(&[0], &[1.0], &[f32::INFINITY], (1, 1, 1), 2, 1).is_err());
     assert!(stitch(&[0, 1], &[1.0, 1.0], &[1.0, f32::NAN], (1, 2, 1), 2, 2).is_err());
+    // The blocked path (tiny blocks) validates the same way.
+    assert!(stitch_blocked(&[5], &[1.0], &[1.0], (1, 1, 1), 2, 1, 1).is_err());
+    assert!(stitch_blocked(&[0], &[f32::NAN], &[1.0], (1, 1, 1), 2, 1, 1).is_err());
+    assert!(stitch_blocked(&[0, 1], &[1.0, 1.0], &[1.0, f32::NAN], (1, 2, 1), 2, 2, 1).is_err());
     assert!(stitch_blocked(&[0], &[1.0], &[1.0], (1, 1, 1), 2, 1, 17).is_err());
     assert!(patch_weights(&[-1.0], 1, 0.3, 1).is_err());
     assert!(batched_knn(&[0.0; 6], (1, 2, 3), 2, true, 1).is_err());
