@@ -11,25 +11,19 @@ The machine is shared, so read ratios rather than absolute times.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from collections.abc import Callable
 
 import ipfn_fast
 import numpy as np
+from _paths import median_time
 from ipfn_fast import _core
 
 ROWS: list[tuple[str, int, str, float, float | None, str]] = []
 
 
 def timeit(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return median_time(fn, repeats)
 
 
 def record(

@@ -10,24 +10,15 @@ the same number of points.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np
 import trimesh
+from _paths import median_time
 from ipfn_fast import _core
 from ipfn_fast.metrics import chamfer_distance, point_to_mesh_distance
 from ipfn_fast.noise import add_noise
 from ipfn_fast.sampling import sample_surface_uniform
-
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main() -> None:

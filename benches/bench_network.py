@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import statistics
 import time
 
 import ipfn_fast
 import numpy as np
 import torch
 from _paths import SHARED
+from _paths import median_time as _median_time
 from ipfn_fast.nn import IterativePFN, config_from_preset
 from ipfn_fast.nn.fast import FusedEdgeConv
 
@@ -30,14 +30,7 @@ MESH = f"{SHARED}/data/meshes/fertility.obj"
 
 
 def median_time(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return _median_time(fn, repeats, warmup)
 
 
 def network_flops(config, num_points: int, fused: bool) -> float:

@@ -82,13 +82,18 @@ def _index_array(x: Any, name: str, ndim: int, upper: int) -> np.ndarray:
     return out
 
 
-def _count(value: Any, name: str, upper: int, what: str) -> int:
+def _integer(value: Any, name: str) -> int:
+    """``value`` as a Python int (numpy integers too); bools and non-integers are rejected."""
     if isinstance(value, bool):
         raise ValueError(f"{name} must be an integer, got {value!r}")  # noqa: TRY004 - the API promises ValueError for every bad argument
     try:
-        v = operator.index(value)
+        return operator.index(value)
     except TypeError:
         raise ValueError(f"{name} must be an integer, got {value!r}") from None
+
+
+def _count(value: Any, name: str, upper: int, what: str) -> int:
+    v = _integer(value, name)
     if not 1 <= v <= upper:
         raise ValueError(f"{name} must be between 1 and the number of {what} ({upper}), got {v}")
     return v
@@ -96,24 +101,14 @@ def _count(value: Any, name: str, upper: int, what: str) -> int:
 
 def _count_index(value: Any, name: str, upper: int) -> int:
     """An integer index in [0, upper)."""
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be an integer, got {value!r}")  # noqa: TRY004 - the API promises ValueError for every bad argument
-    try:
-        v = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer, got {value!r}") from None
+    v = _integer(value, name)
     if not 0 <= v < upper:
         raise ValueError(f"{name} must lie in [0, {upper}), got {v}")
     return v
 
 
 def _threads(num_threads: Any) -> int:
-    if isinstance(num_threads, bool):
-        raise ValueError(f"num_threads must be an integer, got {num_threads!r}")  # noqa: TRY004 - the API promises ValueError for every bad argument
-    try:
-        v = operator.index(num_threads)
-    except TypeError:
-        raise ValueError(f"num_threads must be an integer, got {num_threads!r}") from None
+    v = _integer(num_threads, "num_threads")
     if v < -1:
         raise ValueError(f"num_threads must be -1 (all cores), 0, 1 or more, got {v}")
     return v
@@ -255,12 +250,7 @@ def stitch(
         (ties: lowest patch, then lowest column), -1 for a point in no patch (values row 0).
         O(N + R*P) time and memory; deterministic for every thread count.
     """
-    if isinstance(n_points, bool):
-        raise ValueError(f"n_points must be an integer, got {n_points!r}")  # noqa: TRY004 - the API promises ValueError for every bad argument
-    try:
-        n = operator.index(n_points)
-    except TypeError:
-        raise ValueError(f"n_points must be an integer, got {n_points!r}") from None
+    n = _integer(n_points, "n_points")
     if n < 1:
         raise ValueError(f"n_points must be >= 1, got {n}")
     # The content checks (indices in [0, n), no NaN weight, finite values) run in Rust, fused

@@ -82,7 +82,7 @@ class TrainConfig:
     val_every: int = 200
     checkpoint_every: int = 25
     val_noise: float = 0.015
-    val_points: int = 5000
+    val_points: int = 10000
     plateau_patience: int = 10
     plateau_factor: float = 0.5
     min_lr: float = 1e-7
@@ -635,6 +635,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
+    parser.add_argument("--val-points", type=int, default=10000,
+                        help="points of each validation cloud (use a training resolution)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--seed", type=int, default=0)
@@ -656,7 +658,8 @@ def main(argv: list[str] | None = None) -> int:
     model_config = config_from_preset(args.preset, **overrides)
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
                                plateau_patience=args.patience,
-                               loss=args.loss, val_every=args.val_every, seed=args.seed)
+                               loss=args.loss, val_every=args.val_every,
+                               val_points=args.val_points, seed=args.seed)
     resolutions = tuple(int(r) for r in args.resolutions.split(","))
     cache = Path(args.out) / "cache"
     bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed)
