@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from ipfn_fast.evaluate import format_cell
+
 
 def main(folders: list[str]) -> None:
     means: dict[str, dict[str, dict]] = {}
@@ -29,10 +31,7 @@ def main(folders: list[str]) -> None:
             if cell is None:
                 cells.append("")
                 continue
-            text = f"{cell['cd'] * 1e5:.2f} / {cell['p2m'] * 1e5:.2f}"
-            if "k" in cell:
-                text += f" (k={cell['k']})"
-            cells.append(text)
+            cells.append(format_cell(cell))
         print(f"| {method} | " + " | ".join(cells) + " |")
 
 

@@ -146,6 +146,14 @@ def setting_label(resolution: int, kind: str, scale: float) -> str:
     return f"{res} {kind} {scale * 100:g}%"
 
 
+def format_cell(cell: dict) -> str:
+    """One table cell: ``"CD / P2M"`` x 1e5, plus the chosen k of a best-k row."""
+    text = f"{cell['cd'] * TABLE_SCALE:.2f} / {cell['p2m'] * TABLE_SCALE:.2f}"
+    if "k" in cell:
+        text += f" (k={cell['k']})"
+    return text
+
+
 def _stable_seed(*parts) -> list[int]:
     # Seeds from names, not list positions: adding a shape never changes another's clouds.
     return [zlib.crc32(str(p).encode()) if not isinstance(p, int) else p for p in parts]
@@ -189,10 +197,7 @@ def format_table(results: EvalResults) -> str:
             if cell is None:
                 cells.append("-")
                 continue
-            text = f"{cell['cd'] * TABLE_SCALE:.2f} / {cell['p2m'] * TABLE_SCALE:.2f}"
-            if "k" in cell:
-                text += f" (k={cell['k']})"
-            cells.append(text)
+            cells.append(format_cell(cell))
             secs.append(cell["seconds"])
         cells.append(f"{np.mean(secs):.2f}" if secs else "-")
         body.append(cells)

@@ -320,6 +320,22 @@ impl KdTree {
 
     /// The k nearest points of `q` into `scratch.heap` (unsorted), skipping original index
     /// `exclude` when given. `k` must be >= 1.
+    /// Push the two children of inner `node` with their box distances to `q`, the farther
+    /// first so that the nearer one is popped next (shared by every depth-first query).
+    #[inline]
+    fn push_children(&self, q: &[f32; 3], node: &Node, stack: &mut Vec<(f32, u32)>) {
+        let (na, nb) = (&self.nodes[node.a as usize], &self.nodes[node.b as usize]);
+        let da = box_sq_dist(q, &na.lo, &na.hi);
+        let db = box_sq_dist(q, &nb.lo, &nb.hi);
+        if da <= db {
+            stack.push((db, node.b));
+            stack.push((da, node.a));
+        } else {
+            stack.push((da, node.a));
+            stack.push((db, node.b));
+        }
+    }
+
     pub fn knn_heap(&self, q: &[f32; 3], k: usize, exclude: Option<u32>, scratch: &mut Scratch) {
         let Scratch { heap, stack, .. } = scratch;
         heap.reset(k);
@@ -341,17 +357,7 @@ impl KdTree {
                     }
                 }
             } else {
-                let (na, nb) = (&self.nodes[node.a as usize], &self.nodes[node.b as usize]);
-                let da = box_sq_dist(q, &na.lo, &na.hi);
-                let db = box_sq_dist(q, &nb.lo, &nb.hi);
-                // Push the farther child first so the nearer one is popped next.
-                if da <= db {
-                    stack.push((db, node.b));
-                    stack.push((da, node.a));
-                } else {
-                    stack.push((da, node.a));
-                    stack.push((db, node.b));
-                }
+                self.push_children(q, node, stack);
             }
         }
     }
@@ -475,16 +481,7 @@ impl KdTree {
                     }
                 }
             } else {
-                let (na, nb) = (&self.nodes[node.a as usize], &self.nodes[node.b as usize]);
-                let da = box_sq_dist(q, &na.lo, &na.hi);
-                let db = box_sq_dist(q, &nb.lo, &nb.hi);
-                if da <= db {
-                    stack.push((db, node.b));
-                    stack.push((da, node.a));
-                } else {
-                    stack.push((da, node.a));
-                    stack.push((db, node.b));
-                }
+                self.push_children(q, node, stack);
             }
         }
         best
