@@ -1,6 +1,7 @@
 """The ipfn-fast command line, through cli.main(argv) and once through the console script."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -115,6 +116,7 @@ def test_info(capsys):
     out = capsys.readouterr().out
     assert "points:     307200" in out and "finite:     209280" in out
     assert "rgba: uint32" in out and "WIDTH 640 HEIGHT 480" in out
+    assert re.search(r"noise:      about \d+\.\d\d % of the bounding radius", out)
     assert cli.main(["info", f"{SHARED}/data/real/simple.las"]) == 0
     out = capsys.readouterr().out
     assert "gps_time: float64" in out and "point format 3" in out

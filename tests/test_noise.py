@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from ipfn_fast.noise import COV_MATRIX, NOISE_KINDS, add_noise, parse_noise_spec
+from ipfn_fast.noise import COV_MATRIX, NOISE_KINDS, add_noise, estimate_noise, parse_noise_spec
 
 N = 200_000
 
@@ -90,3 +90,55 @@ def test_bad_arguments():
     for bad in ("gaussian", "pink:0.1", "gaussian:x", "gaussian:-1"):
         with pytest.raises(ValueError):
             parse_noise_spec(bad)
+
+
+def _torus(n: int, seed: int = 0) -> np.ndarray:
+    """Area-uniform samples of a torus (R = 1, r = 0.4): curved everywhere, no edges."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(0, 2 * np.pi, 4 * n)
+    v = rng.uniform(0, 2 * np.pi, 4 * n)
+    keep = rng.uniform(0, 1.4, 4 * n) < 1 + 0.4 * np.cos(v)  # area element (R + r cos v)
+    u, v = u[keep][:n], v[keep][:n]
+    return np.stack([(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u),
+                     0.4 * np.sin(v)], axis=1)
+
+
+@pytest.mark.parametrize("n", [10000, 50000])
+@pytest.mark.parametrize("scale", [0.005, 0.01, 0.02, 0.03])
+def test_estimate_noise_reads_gaussian_std(n, scale):
+    clean = _torus(n) * 7.0 + 100.0  # any units and offset
+    noisy = add_noise(clean, "gaussian", scale, seed=1)
+    before = noisy.copy()
+    est = estimate_noise(noisy, num_threads=1)
+    assert abs(est / scale - 1) < 0.2, est
+    assert np.array_equal(noisy, before), "the input must not be modified"
+
+
+def test_estimate_noise_of_a_clean_smooth_surface_is_small():
+    assert estimate_noise(_torus(10000)) < 0.001
+
+
+def test_estimate_noise_orders_noise_levels():
+    clean = _torus(10000)
+    levels = [estimate_noise(add_noise(clean, "gaussian", s, seed=2)) for s in (0.01, 0.02, 0.03)]
+    assert levels[0] < levels[1] < levels[2]
+
+
+def test_estimate_noise_bad_arguments():
+    pts = _torus(100)
+    with pytest.raises(ValueError, match="points"):
+        estimate_noise(pts[:, :2])
+    with pytest.raises(ValueError, match="at least 7"):
+        estimate_noise(pts[:6])
+    bad = pts.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        estimate_noise(bad)
+    with pytest.raises(ValueError, match="identical"):
+        estimate_noise(np.ones((10, 3)))
+    with pytest.raises(ValueError, match="radius"):
+        estimate_noise(pts, radius=0)
+    with pytest.raises(ValueError, match="quantile"):
+        estimate_noise(pts, quantile=1.5)
+    with pytest.raises(ValueError, match="num_queries"):
+        estimate_noise(pts, num_queries=0)

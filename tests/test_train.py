@@ -109,6 +109,24 @@ def test_checkpoint_resumes_to_the_same_state(tiny_mesh, tmp_path):
         assert torch.equal(pa, pb), name
 
 
+def test_set_lr_on_resume_is_used_and_saved(tiny_mesh, tmp_path):
+    a = _trainer(tiny_mesh, tmp_path)
+    a.train_step()
+    a.save()
+    b = _trainer(tiny_mesh, tmp_path)
+    assert b.load()
+    b.set_lr(3e-4)
+    b.train_step()
+    assert b.optimizer.param_groups[0]["lr"] == 3e-4
+    b.scheduler.step(1.0)  # one validation: the schedule goes on from the new lr
+    assert b.optimizer.param_groups[0]["lr"] == 3e-4
+    b.save()
+    c = _trainer(tiny_mesh, tmp_path)
+    assert c.load() and c.optimizer.param_groups[0]["lr"] == 3e-4
+    with pytest.raises(ValueError, match="lr"):
+        c.set_lr(0)
+
+
 def test_resume_refuses_a_different_architecture(tiny_mesh, tmp_path):
     a = _trainer(tiny_mesh, tmp_path)
     a.train_step()

@@ -118,6 +118,12 @@ def _cmd_info(args) -> int:
     lo, hi = xyz[finite].min(axis=0), xyz[finite].max(axis=0)
     print(f"bounds min: {lo[0]:.6f} {lo[1]:.6f} {lo[2]:.6f}")
     print(f"bounds max: {hi[0]:.6f} {hi[1]:.6f} {hi[2]:.6f}")
+    if finite.sum() >= 7 and (hi > lo).any():
+        from ipfn_fast.noise import estimate_noise
+
+        # Training range of the shipped weights: 0.5 % .. 2 % (Gaussian).
+        print(f"noise:      about {100 * estimate_noise(xyz[finite]):.2f} % of the bounding "
+              f"radius (Gaussian-equivalent estimate)")
     print("attributes:" + ("" if cloud.attributes else " none"))
     for name, values in cloud.attributes.items():
         shape = "" if values.ndim == 1 else f" x{values.shape[1:]}"

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COV_MATRIX", "NOISE_KINDS", "add_noise", "parse_noise_spec"]
+__all__ = ["COV_MATRIX", "NOISE_KINDS", "add_noise", "estimate_noise", "parse_noise_spec"]
 
 #: Correlation of the non-isotropic Gaussian model; its covariance is ``s^2 * COV_MATRIX``.
 COV_MATRIX = np.array([[1.0, -0.5, -0.25], [-0.5, 1.0, -0.25], [-0.25, -0.25, 1.0]])
@@ -90,3 +90,99 @@ def parse_noise_spec(spec: str) -> tuple[str, float]:
     if not np.isfinite(scale) or scale < 0:
         raise ValueError(f"noise scale in {spec!r} must be >= 0")
     return kind, scale
+
+
+def _raw_noise_estimate(unit: np.ndarray, radius: float, quantile: float, num_queries: int,
+                        seed: int, num_threads: int) -> float:
+    """Uncalibrated estimate on unit-sphere points; see :func:`estimate_noise`."""
+    from ipfn_fast import ops
+
+    n = unit.shape[0]
+    rng = np.random.default_rng(seed)
+    queries = np.sort(rng.choice(n, size=min(num_queries, n), replace=False))
+    k = min(_MAX_NEIGHBOURS, n)
+    idx, d2 = ops.knn(unit, unit[queries], k, num_threads=num_threads)
+    nb = unit[idx].astype(np.float64)                        # (Q, k, 3)
+    # Neighbourhood = the ball of `radius`, but never fewer than _MIN_NEIGHBOURS points.
+    w = (d2 <= radius * radius).astype(np.float64)
+    w[:, :_MIN_NEIGHBOURS] = 1.0
+    count = w.sum(axis=1)
+    mean = (nb * w[..., None]).sum(axis=1) / count[:, None]
+    centred = (nb - mean[:, None]) * w[..., None]
+    cov = np.einsum("qki,qkj->qij", centred, centred) / count[:, None, None]
+    _, frame = np.linalg.eigh(cov)                            # column 0 = normal
+    local = np.einsum("qki,qij->qkj", nb - mean[:, None], frame)
+    h, u, v = local[..., 0], local[..., 1], local[..., 2]
+    # Height over the tangent plane as a quadric in (u, v): curvature is not noise.
+    design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=-1) * w[..., None]
+    target = h * w
+    gram = np.einsum("qki,qkj->qij", design, design) + 1e-12 * np.eye(6)
+    coef = np.linalg.solve(gram, np.einsum("qki,qk->qi", design, target)[..., None])[..., 0]
+    resid = target - np.einsum("qki,qi->qk", design, coef)
+    var = (resid ** 2).sum(axis=1) / np.maximum(count - 6.0, 1.0)
+    # A low quantile skips neighbourhoods on sharp edges and thin parts, where even a
+    # clean surface leaves a quadric residual; flat and smooth regions dominate it.
+    return float(np.sqrt(np.quantile(var, quantile)))
+
+
+_MAX_NEIGHBOURS = 256
+_MIN_NEIGHBOURS = 24
+#: Calibration of the raw estimate r against the true Gaussian std s (unit-sphere units):
+#: r = s / (1 + _CAL_B s^2). Noise in the tangent coordinates biases the fit low, by a
+#: factor that grows like s^2 / radius^2 (errors in variables). Fitted to the median ratio
+#: r / s over Poisson-disk samples of the training meshes at 10K and 50K points (0.91 at
+#: s = 2 %, 0.85 at 2.5 %, 0.79 at 3 %).
+_CAL_B = 270.0
+
+
+def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
+                   num_queries: int = 4000, seed: int = 0, num_threads: int = -1) -> float:
+    """Estimates the noise level of a cloud of samples of a surface.
+
+    For ``num_queries`` random points, fits a quadric height field over the local tangent
+    plane (PCA of the neighbours within ``radius``, at least 24 and at most 256 of them) and
+    measures the residual variance; the ``quantile`` of these variances, calibrated so that
+    isotropic Gaussian noise of std ``s`` reads about ``s``, is returned. Cost: one kNN
+    query of ``num_queries x 256`` plus small dense algebra (about 0.3 s).
+
+    Args:
+        points: ``(N, 3)`` finite array, any units, N >= 7.
+        radius: neighbourhood radius, fraction of the unit-sphere radius.
+        quantile: in (0, 1]; low values ignore edges and thin parts.
+        num_queries: points sampled for the estimate.
+        seed: which points are sampled.
+        num_threads: threads of the kNN query (-1 = all).
+
+    Returns:
+        Estimated noise std as a fraction of the unit-sphere radius (0.01 = 1 %).
+
+    Raises:
+        ValueError: bad shape, non-finite rows, fewer than 7 points, bad arguments.
+    """
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"points must be an (N, 3) array; got shape {arr.shape}")
+    if arr.shape[0] < 7:
+        raise ValueError(f"points must hold at least 7 points to fit a quadric; got {arr.shape[0]}")
+    if not np.isfinite(arr).all():
+        raise ValueError("points must be finite (no NaN or Inf rows)")
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a positive fraction of the unit-sphere radius; got {radius}")
+    if not (0 < quantile <= 1):
+        raise ValueError(f"quantile must be in (0, 1]; got {quantile}")
+    if int(num_queries) < 1:
+        raise ValueError(f"num_queries must be >= 1; got {num_queries}")
+    center = (arr.min(axis=0) + arr.max(axis=0)) / 2.0
+    scale = _unit_sphere_radius(arr)
+    if scale == 0:
+        raise ValueError("points are all identical; there is no surface to measure")
+    unit = ((arr - center) / scale).astype(np.float32)
+    raw = _raw_noise_estimate(unit, float(radius), float(quantile), int(num_queries), int(seed),
+                              num_threads)
+    # Invert r = s / (1 + b s^2) on its increasing branch (s < 1 / sqrt(b) = 6 %); cap there.
+    disc = 1.0 - 4.0 * _CAL_B * raw * raw
+    if raw == 0:
+        return 0.0
+    if disc <= 0:
+        return float(1.0 / np.sqrt(_CAL_B))
+    return float((1.0 - np.sqrt(disc)) / (2.0 * _CAL_B * raw))

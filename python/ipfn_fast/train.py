@@ -494,6 +494,17 @@ class Trainer:
         self.best_val = float(meta["best_val"])
         return True
 
+    def set_lr(self, lr: float) -> None:
+        """Set the learning rate by hand (a manual step of the schedule, e.g. on resume).
+
+        ReduceLROnPlateau keeps its best value and patience counter; it goes on reducing from
+        ``lr``. The change shows in ``log.csv``'s ``lr`` column from the next row on."""
+        if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a positive number, got {lr!r}")
+        for group in self.optimizer.param_groups:
+            group["lr"] = float(lr)
+        self.scheduler._last_lr = [float(lr)] * len(self.optimizer.param_groups)
+
     def export(self, path: str | Path, extra: dict | None = None) -> None:
         """Write the model alone (eval weights) with :func:`ipfn_fast.save_model`."""
         from ipfn_fast.weights import save_model
@@ -629,6 +640,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patch-size", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--set-lr", type=float, default=None,
+                        help="on resume, set the learning rate to this (manual schedule step)")
     parser.add_argument("--patience", type=int, default=10,
                         help="ReduceLROnPlateau patience, in validations")
     parser.add_argument("--loss", choices=["adaptive", "fixed"], default="adaptive")
@@ -669,9 +682,12 @@ def main(argv: list[str] | None = None) -> int:
                       val_clouds=val_bank.clouds if val_bank else None,
                       val_names=val_bank.names if val_bank else None, device=args.device)
     resumed = trainer.load()
+    if args.set_lr is not None:
+        trainer.set_lr(args.set_lr)
     print(f"{'resumed at step ' + str(trainer.step) if resumed else 'new run'}: "
           f"{len(bank.clouds)} training clouds from {len(sources)} sources, "
-          f"{trainer.model.num_parameters():,} parameters ({model_config.preset})", file=sys.stderr)
+          f"{trainer.model.num_parameters():,} parameters ({model_config.preset}), "
+          f"lr {trainer.optimizer.param_groups[0]['lr']:g}", file=sys.stderr)
     max_seconds = args.hours * 3600 if args.hours else None
     trainer.run(args.steps, max_seconds=max_seconds, progress=not args.no_progress)
     if args.export:
