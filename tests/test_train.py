@@ -10,6 +10,7 @@ import torch
 import trimesh
 from ipfn_fast import train as T
 from ipfn_fast.nn import config_from_preset
+from safetensors.torch import load_file
 
 TINY = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16, decoder_widths=(8,))
 
@@ -125,6 +126,27 @@ def test_set_lr_on_resume_is_used_and_saved(tiny_mesh, tmp_path):
     assert c.load() and c.optimizer.param_groups[0]["lr"] == 3e-4
     with pytest.raises(ValueError, match="lr"):
         c.set_lr(0)
+
+
+def test_snapshots_and_their_average(tiny_mesh, tmp_path):
+    import ipfn_fast
+
+    a = _trainer(tiny_mesh, tmp_path, snapshot_every=2)
+    a.run(4, progress=False)
+    snaps = sorted((tmp_path / "snapshots").glob("step_*.safetensors"))
+    assert [p.name for p in snaps] == ["step_000002.safetensors", "step_000004.safetensors"]
+    assert "optim.state" not in " ".join(load_file(str(snaps[0])))  # model only
+    with pytest.raises(ValueError, match="snapshot"):
+        _trainer(tiny_mesh, tmp_path).load("snapshots/step_000002")
+    out = T.average_checkpoints(snaps, tmp_path / "avg.safetensors")
+    avg = ipfn_fast.load_model(out).state_dict()
+    one, two = (load_file(str(p)) for p in snaps)
+    for name, value in avg.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, (one[f"model.{name}"] + two[f"model.{name}"]) / 2)
+    assert json.loads(out.with_suffix(".json").read_text())["training"]["averaged_steps"] == [2, 4]
+    with pytest.raises(ValueError, match="at least one"):
+        T.average_checkpoints([], tmp_path / "none.safetensors")
 
 
 def test_resume_refuses_a_different_architecture(tiny_mesh, tmp_path):

@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,6 +67,8 @@ class TrainConfig:
         streams: noisy instances alive at once (a batch mixes shapes).
         val_every: steps between validations (each followed by a checkpoint).
         checkpoint_every: steps between checkpoints.
+        snapshot_every: steps between model-only snapshots ``snapshots/step_NNNNNN.*``
+            (0 = none), for :func:`average_checkpoints`.
         val_noise, val_points: Gaussian noise and size of the validation clouds.
         seed: seed of the whole data stream and of the weight initialisation.
     """
@@ -81,6 +84,7 @@ class TrainConfig:
     streams: int = 4
     val_every: int = 200
     checkpoint_every: int = 25
+    snapshot_every: int = 0
     val_noise: float = 0.015
     val_points: int = 10000
     plateau_patience: int = 10
@@ -451,10 +455,13 @@ class Trainer:
         return float(np.mean(scores))
 
     # -- checkpoints ---------------------------------------------------------------------
-    def save(self, name: str = "checkpoint") -> Path:
+    def save(self, name: str = "checkpoint", model_only: bool = False) -> Path:
+        """Write ``run_dir/name.safetensors`` + ``.json`` atomically; ``model_only`` leaves
+        out the optimiser (a snapshot: exportable, not resumable)."""
         tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
         opt_tensors, opt_meta = _flatten_optimizer(self.optimizer.state_dict())
-        tensors.update(opt_tensors)
+        if not model_only:
+            tensors.update(opt_tensors)
         meta = {
             "model_config": self.model_config.to_dict(),
             "train_config": dataclasses.asdict(self.config),
@@ -462,11 +469,12 @@ class Trainer:
             "samples_seen": self.step * self.config.batch_size,
             "train_seconds": self.train_seconds,
             "best_val": self.best_val,
-            "optimizer": opt_meta,
+            "optimizer": None if model_only else opt_meta,
             "scheduler": self.scheduler.state_dict(),
             "torch_rng": None,  # all randomness of the run is drawn from seeded numpy generators
         }
         weights_path = self.run_dir / f"{name}.safetensors"
+        weights_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = weights_path.with_name(weights_path.name + ".tmp")
         save_file(tensors, str(tmp))
         os.replace(tmp, weights_path)
@@ -480,6 +488,8 @@ class Trainer:
         if not (weights_path.exists() and meta_path.exists()):
             return False
         meta = json.loads(meta_path.read_text())
+        if meta.get("optimizer") is None:
+            raise ValueError(f"{meta_path} is a model-only snapshot; it cannot resume a run")
         saved_config = ModelConfig.from_dict(meta["model_config"])
         if saved_config != self.model_config:
             raise ValueError(f"checkpoint {weights_path} has model config {saved_config}, "
@@ -527,7 +537,7 @@ class Trainer:
         checkpoint every ``val_every`` steps and at the end."""
         log_path = self.run_dir / "log.csv"
         new_log = not log_path.exists()
-        log = open(log_path, "a", newline="")
+        log = open(log_path, "a", newline="")  # noqa: SIM115 - closed in the finally below
         writer = csv.writer(log)
         if new_log:
             writer.writerow(["step", "samples_seen", "train_seconds", "lr", "loss",
@@ -568,6 +578,8 @@ class Trainer:
                     val = val_cd
                 if self.step % self.config.val_every == 0 or self.step % self.config.checkpoint_every == 0:
                     self.save()
+                if self.config.snapshot_every and self.step % self.config.snapshot_every == 0:
+                    self.save(f"snapshots/step_{self.step:06d}", model_only=True)
                 if self.step % log_every == 0 or val != "":
                     writer.writerow([self.step, self.step * self.config.batch_size,
                                      round(self.train_seconds, 2),
@@ -607,6 +619,65 @@ def export_checkpoint(run_dir: str | Path, out_path: str | Path, name: str = "ch
     return Path(out_path)
 
 
+def average_checkpoints(checkpoints: Sequence[str | Path], out_path: str | Path,
+                        extra: dict | None = None) -> Path:
+    """Uniform average of the model weights of several checkpoints or snapshots of one run
+    (stochastic weight averaging over the last steps), written as shippable weights.
+
+    With a constant learning rate the weights of a small-batch run wander around a minimum;
+    their mean sits nearer its centre than any one of them (Izmailov et al. 2018). BatchNorm
+    running statistics are averaged like the weights.
+
+    Args:
+        checkpoints: paths without suffix (``runs/x/snapshots/step_001800``) or with
+            ``.safetensors``; each needs its ``.json``. Same architecture for all.
+        out_path: the ``.safetensors`` to write (+ ``.json``), see :func:`ipfn_fast.save_model`.
+        extra: more facts for the JSON's ``training`` entry.
+
+    Returns:
+        ``out_path``.
+
+    Raises:
+        ValueError: no checkpoints, or checkpoints of different architectures.
+    """
+    from ipfn_fast.weights import save_model
+
+    stems = [Path(str(c)[:-len(".safetensors")] if str(c).endswith(".safetensors") else c)
+             for c in checkpoints]
+    if not stems:
+        raise ValueError("checkpoints must name at least one checkpoint")
+    metas = [json.loads(stem.with_name(stem.name + ".json").read_text()) for stem in stems]
+    configs = {json.dumps(m["model_config"], sort_keys=True) for m in metas}
+    if len(configs) != 1:
+        raise ValueError("checkpoints must all have the same model config")
+    total: dict[str, torch.Tensor] = {}
+    for stem in stems:
+        tensors = load_file(str(stem.with_name(stem.name + ".safetensors")))
+        for key, value in tensors.items():
+            if not key.startswith("model."):
+                continue
+            if value.is_floating_point():
+                total[key] = total.get(key, 0) + value.double()
+            else:  # BatchNorm's num_batches_tracked: the last one
+                total[key] = value
+    model = IterativePFN(ModelConfig.from_dict(metas[0]["model_config"]))
+    state = {k[6:]: (v / len(stems)).to(torch.float32) if v.is_floating_point() else v
+             for k, v in total.items()}
+    model.load_state_dict(state)
+    last = max(metas, key=lambda m: m["step"])
+    facts = {
+        "steps": last["step"],
+        "samples_seen": last["samples_seen"],
+        "cpu_hours": last["train_seconds"] / 3600.0,
+        "train_config": last["train_config"],
+        "averaged_steps": [m["step"] for m in metas],
+        "checkpoint": [f"{s.parent.name}/{s.name}" for s in stems],
+    }
+    facts.update(extra or {})
+    save_model(model, out_path, training=facts)
+    return Path(out_path)
+
+
 # --------------------------------------------------------------------------------------
 # Command line
 
@@ -640,6 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patch-size", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--snapshot-every", type=int, default=0,
+                        help="write model-only snapshots every this many steps (0 = none)")
     parser.add_argument("--set-lr", type=float, default=None,
                         help="on resume, set the learning rate to this (manual schedule step)")
     parser.add_argument("--patience", type=int, default=10,
@@ -672,7 +745,8 @@ def main(argv: list[str] | None = None) -> int:
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
                                plateau_patience=args.patience,
                                loss=args.loss, val_every=args.val_every,
-                               val_points=args.val_points, seed=args.seed)
+                               val_points=args.val_points, seed=args.seed,
+                               snapshot_every=args.snapshot_every)
     resolutions = tuple(int(r) for r in args.resolutions.split(","))
     cache = Path(args.out) / "cache"
     bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed)
