@@ -459,8 +459,9 @@ class Trainer:
         """Write ``run_dir/name.safetensors`` + ``.json`` atomically; ``model_only`` leaves
         out the optimiser (a snapshot: exportable, not resumable)."""
         tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-        opt_tensors, opt_meta = _flatten_optimizer(self.optimizer.state_dict())
+        opt_meta = None
         if not model_only:
+            opt_tensors, opt_meta = _flatten_optimizer(self.optimizer.state_dict())
             tensors.update(opt_tensors)
         meta = {
             "model_config": self.model_config.to_dict(),
@@ -469,7 +470,7 @@ class Trainer:
             "samples_seen": self.step * self.config.batch_size,
             "train_seconds": self.train_seconds,
             "best_val": self.best_val,
-            "optimizer": None if model_only else opt_meta,
+            "optimizer": opt_meta,
             "scheduler": self.scheduler.state_dict(),
             "torch_rng": None,  # all randomness of the run is drawn from seeded numpy generators
         }
