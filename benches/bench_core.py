@@ -17,7 +17,7 @@ from collections.abc import Callable
 import ipfn_fast
 import numpy as np
 from _paths import median_time
-from ipfn_fast import _core
+from ipfn_fast._reference import farthest_point_sampling_naive
 
 ROWS: list[tuple[str, int, str, float, float | None, str]] = []
 
@@ -107,22 +107,18 @@ def run_w2(pts: np.ndarray, r: int, n: int, repeats: int) -> None:
     # W2 exact FPS from index 0, R samples.
     t_ours = timeit(lambda: ipfn_fast.farthest_point_sampling(pts, r, start=0), repeats)
     record("W2 FPS exact", n, "ipfn_fast farthest_point_sampling", t_ours, None)
+    tree = ipfn_fast.KDTree(pts)
+    t = timeit(lambda: tree.farthest_point_sampling(r, start=0), repeats)
+    record("W2 FPS exact", n, "ipfn_fast KDTree.farthest_point_sampling", t, t_ours,
+           "tree prebuilt")  # fmt: skip
     import fpsample
 
     h = 7 if n <= 100_000 else 9
     t = timeit(lambda: fpsample.bucket_fps_kdline_sampling(pts, r, h, start_idx=0), repeats)
     record("W2 FPS exact", n, f"fpsample bucket_fps_kdline(h={h})", t, t_ours)
-    t = timeit(
-        lambda: _core.farthest_point_sampling_brute(pts, r, 0), 1 if n > 100_000 else repeats
-    )
-    record(
-        "W2 FPS exact",
-        n,
-        "plain O(N*R) loop (ours, serial)",
-        t,
-        t_ours,
-        "1 run" if n > 100_000 else "",
-    )
+    if n <= 100_000:  # O(N*R): minutes at 1M points
+        t = timeit(lambda: farthest_point_sampling_naive(pts, r, 0), 1)
+        record("W2 FPS exact", n, "numpy O(N*R) loop (_reference)", t, t_ours, "1 run")
 
 
 def run_w3(pts: np.ndarray, seeds: np.ndarray, k: int, r: int, n: int, repeats: int) -> None:

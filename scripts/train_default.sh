@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# Trains the shipped default weights (python/ipfn_fast/weights/default.*) on this repository's
-# development meshes. Resumable: rerun the same command and it continues from runs/default.
+# Trains the shipped default weights (python/ipfn_fast/weights/default.*) on the development
+# meshes of ../shared/data/meshes. Resumable: rerun the same command and it continues exactly
+# from $RUN_DIR/checkpoint.safetensors.
 # Split of ../shared/data/meshes (fixed, written in the model card):
-#   evaluation (never trained on, never validated on): see EVAL_MESHES
-#   validation (ReduceLROnPlateau on Chamfer distance): see VAL_MESHES
+#   evaluation (never trained on, never validated on): EVAL_MESHES
+#   validation (ReduceLROnPlateau and the best checkpoint): VAL_MESHES
 #   training: every other mesh of the folder
+# Run v2 (patch-radius normalisation, noise 0-3 %, four sampling patterns, bf16 autocast)
+# was started from the v0.1 lite weights: INIT_FROM=<v0.1 default.safetensors> for a new run
+# (ignored once the run folder has a checkpoint).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data/meshes}
@@ -12,6 +16,8 @@ EVAL_MESHES="fertility.obj,m355.off,cycloidal.ply,chair_model.obj,ADIS16480.STL,
 VAL_MESHES="$DATA/m60.off $DATA/trim-star.obj"
 exec python3 -m ipfn_fast.train \
   --meshes "$DATA" --exclude "$EVAL_MESHES" --val $VAL_MESHES \
-  --out "${RUN_DIR:-runs/default}" --preset "${PRESET:-lite}" \
-  --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-1e-3}" --patience "${PATIENCE:-3}" \
-  --val-every "${VAL_EVERY:-100}" --hours "${HOURS:-2.5}" --no-progress "$@"
+  --out "${RUN_DIR:-runs/v2}" --preset "${PRESET:-lite}" \
+  ${INIT_FROM:+--init-from "$INIT_FROM"} \
+  --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-5e-4}" --patience "${PATIENCE:-3}" \
+  --precision "${PRECISION:-auto}" --val-every "${VAL_EVERY:-100}" --hours "${HOURS:-2.5}" \
+  --no-progress "$@"

@@ -8,11 +8,20 @@ import sys
 
 import numpy as np
 import pytest
-from _paths import SHARED
+import trimesh
 from ipfn_fast import cli
 from ipfn_fast.io import PointCloud, read_points, write_points
 
-MESHES = f"{SHARED}/data/meshes"
+
+@pytest.fixture(scope="module")
+def mesh_dir(tmp_path_factory):
+    """Two procedural meshes in two formats: a capsule (OBJ) and a bumpy box (OFF)."""
+    folder = tmp_path_factory.mktemp("meshes")
+    trimesh.creation.capsule(height=1.0, radius=0.4, count=[24, 24]).export(folder / "capsule.obj")
+    box = trimesh.creation.box((1.0, 0.6, 0.3)).subdivide().subdivide()
+    box.vertices += 0.02 * np.sin(7 * box.vertices[:, [1, 2, 0]])
+    box.export(folder / "box.off")
+    return folder
 
 
 def fake_denoise(points, **kwargs):
@@ -51,7 +60,10 @@ def test_denoise_keeps_nan_rows_and_attributes(tmp_path, fake, organized_pcd, ca
     src, res = read_points(organized_pcd), read_points(out)
     nan = ~np.isfinite(src.xyz).all(1)
     assert nan.sum() == 2 and np.isnan(res.xyz[nan]).all()
-    assert not np.allclose(res.xyz[~nan], src.xyz[~nan])
+    kwargs = fake.kwargs
+    # The fake filter's result, row for row (finite rows only, NaN rows untouched).
+    np.testing.assert_allclose(res.xyz[~nan], fake_denoise(src.xyz)[~nan], rtol=1e-6)
+    fake.kwargs = kwargs
     np.testing.assert_array_equal(res.attributes["rgb"], src.attributes["rgb"])
     assert (res.meta["width"], res.meta["height"]) == (6, 5)
     assert fake.kwargs["nan_policy"] == "keep" and fake.kwargs["niters"] == 2
@@ -111,22 +123,49 @@ def test_denoise_example(tmp_path, fake, capsys):
     assert cli.main(["denoise", "--example"]) == 2  # argparse: OUT missing
 
 
-def test_info(capsys):
-    assert cli.main(["info", f"{SHARED}/data/real/table_scene_mug_stereo_textured.pcd"]) == 0
+@pytest.fixture
+def written_pcd(tmp_path):
+    """An organized 20 x 15 ascii PCD with 40 NaN holes and a packed rgba field, by hand."""
+    rng = np.random.default_rng(1)
+    u, v = np.meshgrid(np.linspace(-1, 1, 20), np.linspace(-1, 1, 15))
+    xyz = np.column_stack([u.ravel(), v.ravel(), 0.2 * u.ravel() ** 2])
+    xyz += rng.normal(scale=0.005, size=xyz.shape)
+    xyz[rng.choice(300, 40, replace=False)] = np.nan
+    rgba = rng.integers(0, 2**32, 300, dtype=np.uint64)
+    rows = "\n".join(f"{x!r} {y!r} {z!r} {c}" for (x, y, z), c in zip(xyz.tolist(), rgba))
+    path = tmp_path / "frame.pcd"
+    path.write_text("VERSION 0.7\nFIELDS x y z rgba\nSIZE 8 8 8 4\nTYPE F F F U\n"
+                    "COUNT 1 1 1 1\nWIDTH 20\nHEIGHT 15\nVIEWPOINT 0 0 0 1 0 0 0\n"
+                    f"POINTS 300\nDATA ascii\n{rows}\n")  # fmt: skip
+    return path
+
+
+def test_info(tmp_path, written_pcd, capsys):
+    import laspy
+
+    assert cli.main(["info", str(written_pcd)]) == 0
     out = capsys.readouterr().out
-    assert "points:     307200" in out and "finite:     209280" in out
-    assert "rgba: uint32" in out and "WIDTH 640 HEIGHT 480" in out
+    assert "format:     pcd" in out
+    assert "points:     300" in out and "finite:     260" in out
+    assert "rgba: uint32" in out and "WIDTH 20 HEIGHT 15" in out and "DATA ascii" in out
     assert re.search(r"noise:      about \d+\.\d\d % of the bounding radius", out)
-    assert cli.main(["info", f"{SHARED}/data/real/simple.las"]) == 0
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.offsets, header.scales = [630_000.0, 4_830_000.0, 0.0], [0.01, 0.01, 0.01]
+    las = laspy.LasData(header)
+    las.points = laspy.ScaleAwarePointRecord.zeros(50, header=header)
+    las.x = 630_000 + np.arange(50.0)
+    las.y = 4_830_000 + np.arange(50.0) ** 1.5
+    las.z = np.sin(np.arange(50.0))
+    las.gps_time = np.arange(50.0)
+    las.write(str(tmp_path / "tile.las"))
+    assert cli.main(["info", str(tmp_path / "tile.las")]) == 0
     out = capsys.readouterr().out
-    assert "gps_time: float64" in out and "point format 3" in out
+    assert "points:     50" in out and "gps_time: float64" in out and "point format 3" in out
+    assert "bounds min: 630000.000000 4830000.000000" in out
+    assert "offsets [630000.0, 4830000.0, 0.0]" in out and "version 1.2" in out
 
 
-def test_eval_writes_tables_and_figures(tmp_path, capsys):
-    mesh_dir = tmp_path / "meshes"
-    mesh_dir.mkdir()
-    for name in ("m32.off", "rabbit.obj"):
-        shutil.copy(f"{MESHES}/{name}", mesh_dir / name)
+def test_eval_writes_tables_and_figures(tmp_path, mesh_dir, capsys):
     out, figs = tmp_path / "out", tmp_path / "figs"
     args = ["eval", "--meshes", str(mesh_dir), "--resolutions", "600",
             "--noise", "gaussian:0.01,laplace:0.02", "--methods", "jet,noisy",
@@ -145,38 +184,148 @@ def test_eval_writes_tables_and_figures(tmp_path, capsys):
     assert best["k"] == min(jets, key=jets.get) and best["cd"] == min(jets.values())
     assert len(list(figs.glob("*.png"))) == 2 * 2
     # --shapes picks a subset; an unknown shape is a usage error.
-    assert cli.main([*args[:-5], "--shapes", "m32", "--quiet"]) == 0
-    assert "m32" not in capsys.readouterr().err
+    assert cli.main([*args[:-5], "--shapes", "box", "--quiet"]) == 0
+    assert "capsule" not in capsys.readouterr().out
     assert cli.main([*args[:-5], "--shapes", "nope"]) == 2
     assert "nope" in capsys.readouterr().err
 
 
-def test_eval_bad_options(tmp_path, capsys):
+def test_eval_bad_options(tmp_path, mesh_dir, capsys):
+    meshes = str(mesh_dir)
     assert cli.main(["eval", "--meshes", str(tmp_path / "none")]) == 2
-    assert cli.main(["eval", "--meshes", MESHES, "--noise", "pink:1"]) == 2
-    assert cli.main(["eval", "--meshes", MESHES, "--resolutions", "abc"]) == 2
-    assert cli.main(["eval", "--meshes", MESHES, "--methods", "magic"]) == 2
+    assert cli.main(["eval", "--meshes", meshes, "--noise", "pink:1"]) == 2
+    assert cli.main(["eval", "--meshes", meshes, "--resolutions", "abc"]) == 2
+    assert cli.main(["eval", "--meshes", meshes, "--methods", "magic"]) == 2
     assert capsys.readouterr().err.count("ipfn-fast: error:") == 4
 
 
-def test_train_forwards_arguments(monkeypatch):
-    import types
+def test_train_arguments_go_to_the_trainer(monkeypatch, tmp_path):
+    from ipfn_fast.train import cli as train_cli
 
     seen = {}
-    fake_train = types.ModuleType("ipfn_fast.train")
-    fake_train.main = lambda argv: seen.setdefault("argv", argv) and 7
-    monkeypatch.setitem(sys.modules, "ipfn_fast.train", fake_train)
-    monkeypatch.setattr("ipfn_fast.train", fake_train, raising=False)
-    assert cli.main(["train", "--epochs", "3", "--help-me", "x"]) == 7
-    assert seen["argv"] == ["--epochs", "3", "--help-me", "x"]
+    monkeypatch.setattr(train_cli, "run_from_args", lambda args: seen.setdefault("a", args) and 7)
+    assert cli.main(["train", "--meshes", str(tmp_path), "--out", str(tmp_path / "r"),
+                     "--steps", "3", "--precision", "bfloat16"]) == 7
+    assert seen["a"].steps == 3 and seen["a"].precision == "bfloat16"
+    assert cli.main(["train", "--precision", "fp8"]) == 2  # argparse: bad choice, no trace
 
 
-def test_console_script():
+def test_version(capsys):
+    import ipfn_fast
+
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"ipfn-fast {ipfn_fast.__version__}"
+
+
+@pytest.mark.parametrize(("device", "needle"), [
+    ("gpu", "unknown device 'gpu'"),
+    ("cuda:x", "unknown device"),
+    ("cuda:", "unknown device"),
+])
+def test_bad_device_is_one_line_and_exit_2(tmp_path, fake, device, needle, capsys):
+    out = tmp_path / "o.ply"
+    assert cli.main(["denoise", "--example", str(out), "--device", device]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1 and not out.exists()
+
+
+def test_cuda_without_a_gpu_is_a_user_error(tmp_path, fake, capsys):
+    import torch
+
+    code = cli.main(["denoise", "--example", str(tmp_path / "o.ply"), "--device", "cuda",
+                     "--no-progress"])
+    if torch.cuda.is_available():  # a GPU machine: the device is accepted
+        assert code == 0 and fake.kwargs["device"] == "cuda"
+    else:
+        err = capsys.readouterr().err
+        assert code == 2 and "cuda" in err and err.count("\n") == 1
+
+
+def test_library_errors_name_the_file(tmp_path, capsys):
+    """A cloud too small for the model's graphs: the one-line error names the input file."""
+    src = tmp_path / "tiny.xyz"
+    np.savetxt(src, np.random.default_rng(0).random((10, 3)))
+    assert cli.main(["denoise", str(src), str(tmp_path / "o.xyz"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"ipfn-fast: error: {src}:") and "k + 1" in err
+    assert not (tmp_path / "o.xyz").exists()
+
+
+def test_bad_weights_file_names_it(tmp_path, capsys):
+    bad = tmp_path / "w.safetensors"
+    bad.write_bytes(b"not a model")
+    assert cli.main(["denoise", "--example", str(tmp_path / "o.ply"), "--weights", str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
+    assert cli.main(["denoise", "--example", str(tmp_path / "o.ply"), "--weights",
+                     str(tmp_path / "none.safetensors")]) == 2
+    assert "none.safetensors: no such weights file" in capsys.readouterr().err
+
+
+def test_save_example_writes_the_noisy_input(tmp_path, fake, capsys):
+    from ipfn_fast.cli import EXAMPLE_PATH
+
+    out, noisy = tmp_path / "den.ply", tmp_path / "noisy.xyz"
+    assert cli.main(["denoise", "--example", str(out), "--save-example", str(noisy),
+                     "--no-progress"]) == 0
+    np.testing.assert_array_equal(read_points(noisy).xyz, read_points(EXAMPLE_PATH).xyz)
+    assert cli.main(["denoise", "--example", str(out), "--save-example", str(noisy)]) == 2
+    assert "--force" in capsys.readouterr().err  # both outputs refuse to be overwritten
+
+
+def test_import_is_light_and_submodules_are_lazy():
+    code = ("import sys, ipfn_fast; assert 'torch' not in sys.modules; "
+            "ipfn_fast.io, ipfn_fast.metrics, ipfn_fast.noise, ipfn_fast.geometry, "
+            "ipfn_fast.sampling, ipfn_fast.ops; assert 'torch' not in sys.modules; "
+            "import ipfn_fast.cli; assert 'torch' not in sys.modules; "
+            "ipfn_fast.denoise; assert 'torch' in sys.modules; print('ok')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+def test_help_and_errors_do_not_import_torch():
+    """--help, --version, info and argument errors answer without loading torch."""
+    code = ("import sys; from ipfn_fast import cli; "
+            "codes = [cli.main(['denoise', 'a.xyz']), cli.main(['info', '/nonexistent.ply']), "
+            "cli.main(['denoise', '--example', 'x.ply', '--device', 'gpu'])]; "
+            "assert codes == [2, 2, 2], codes; assert 'torch' not in sys.modules; print('ok')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+def test_console_script(written_pcd):
     exe = shutil.which("ipfn-fast")
     assert exe is not None, "console script not installed (pip install -e .)"
-    ok = subprocess.run([exe, "info", f"{SHARED}/data/real/car6.pcd"],
+    ok = subprocess.run([exe, "info", str(written_pcd)],
                         check=False, capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert ok.returncode == 0 and "points:     10031" in ok.stdout
-    bad = subprocess.run([exe, "info", f"{SHARED}/data/real/missing.pcd"],
+    assert ok.returncode == 0 and "points:     300" in ok.stdout and "finite:     260" in ok.stdout
+    missing = written_pcd.with_name("missing.pcd")
+    bad = subprocess.run([exe, "info", str(missing)],
                          check=False, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "missing.pcd" in bad.stderr
+
+
+def test_eval_sampling_patterns_noise_zero_and_the_harm_table(tmp_path, mesh_dir, capsys):
+    out = tmp_path / "out"
+    args = ["eval", "--meshes", str(mesh_dir), "--resolutions", "500",
+            "--sampling", "poisson,scanline", "--noise", "gaussian:0,gaussian:0.01",
+            "--methods", "jet,noisy", "--jet-k", "12", "--out", str(out), "--quiet"]
+    assert cli.main(args) == 0
+    table = capsys.readouterr().out
+    for label in ("500 gaussian 0%", "500 scanline gaussian 0%", "500 scanline gaussian 1%"):
+        assert label in table
+    assert "shapes with a higher CD than their input" in table
+    records = json.loads((out / "results.json").read_text())["records"]
+    assert {r["sampling"] for r in records} == {"poisson", "scanline"}
+    for r in records:
+        if r["method"] == "noisy":
+            assert r["displacement"] == 0.0
+        elif r["scale"] == 0:
+            # Jet smoothing moves the points of a clean cloud (a reference for the harm).
+            assert r["displacement"] > 0
+    means = json.loads((out / "results.json").read_text())["means"]
+    # At noise 0 the input's CD is 0: any smoothing "harms" by CD, and the table says so.
+    assert means["jet k=12"]["500 gaussian 0%"]["worse"] == 2
+    assert cli.main([*args[:5], "--sampling", "blue"]) == 2
+    assert "--sampling" in capsys.readouterr().err

@@ -7,11 +7,9 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from _paths import SHARED
-from ipfn_fast import _reference, pipeline
+from ipfn_fast import _reference, geometry, pipeline
 from ipfn_fast.nn import IterativePFN, config_from_preset
 
-MESH = f"{SHARED}/data/meshes/fertility.obj"
 PATCH = 200  # small patches keep the tests fast; the pipeline is size-generic
 
 
@@ -29,7 +27,8 @@ def model() -> IterativePFN:
 
 @pytest.fixture(scope="module")
 def cloud() -> np.ndarray:
-    mesh = trimesh.load(MESH, force="mesh")
+    # A procedural surface with curvature of both signs (a torus), in arbitrary units.
+    mesh = trimesh.creation.torus(3.0, 1.2, major_sections=64, minor_sections=32)
     pts, _ = trimesh.sample.sample_surface(mesh, 900, seed=0)
     pts = np.asarray(pts, dtype=np.float64)
     pts += 0.01 * np.linalg.norm(pts - pts.mean(0), axis=1).max() * \
@@ -49,12 +48,44 @@ def run(points, model, **kw):
     return ipfn_fast.denoise(points, model, patch_size=PATCH, device="cpu", **kw)
 
 
+def _radius(points) -> float:
+    return geometry.unit_sphere(points).scale
+
+
+def network_on_patches(model, unit, plan):
+    """The plain module (reference formulas) on every patch, scaled as the model expects:
+    ``(R, P, 3)`` filtered members in unit-sphere coordinates."""
+    seeds = unit[plan.seeds][:, None]
+    scales = np.ones(plan.num_patches, np.float32)
+    if model.config.patch_radius is not None:
+        scales = geometry.patch_scales(plan.sq_dists, model.config.patch_radius)
+    patches = torch.from_numpy((unit[plan.indices] - seeds) / scales[:, None, None])
+    with torch.inference_mode():
+        return model(patches, reference=True).numpy() * scales[:, None, None] + seeds
+
+
+def oracle(points, model, patch_size=PATCH, seed_k=6, support=1.0 / 3.0):
+    """denoise from the naive reference steps: normalise -> naive FPS seeds (+ coverage
+    seeds of the pipeline's plan) -> naive kNN patches -> network -> naive weights ->
+    naive argmax -> restore."""
+    unit, norm = pipeline.normalize(points)
+    plan = pipeline.plan_patches(unit, patch_size, seed_k)
+    indices, sq = _reference.build_patches_naive(unit, plan.seeds, min(patch_size, len(unit)))
+    plan = pipeline.PatchPlan(plan.seeds, indices, sq, plan.num_fps_seeds)
+    values = network_on_patches(model, unit, plan)
+    weights = _reference.patch_weights_naive(sq, support)
+    stitched, owner = _reference.stitch_naive(indices, weights, values, len(unit))
+    assert (owner >= 0).all()
+    return norm.restore(stitched)
+
+
 def test_contract_numpy(cloud, model):
     before = cloud.copy()
     out = run(cloud, model)
     assert isinstance(out, np.ndarray) and out.dtype == np.float32 and out.shape == cloud.shape
     assert np.array_equal(cloud, before), "the input must not be modified"
-    assert np.isfinite(out).all() and not np.array_equal(out, cloud)
+    assert np.isfinite(out).all()
+    assert_mostly_close(out, oracle(cloud, model), _radius(cloud))
     out64 = run(cloud.astype(np.float64), model)
     assert out64.dtype == np.float64
     assert_mostly_close(out64, out, pipeline.normalize(cloud)[1].scale)
@@ -94,9 +125,7 @@ def test_pipeline_matches_the_oracles(cloud, model):
     _, ref_sq = _reference.build_patches_naive(unit, plan.seeds, PATCH)
     np.testing.assert_allclose(plan.sq_dists, ref_sq, rtol=1e-5, atol=1e-7)
     values = pipeline.filter_patches(model.fuse(), unit, plan)
-    patches = torch.from_numpy(unit[plan.indices] - unit[plan.seeds][:, None])
-    with torch.inference_mode():
-        direct = model(patches, reference=True).numpy() + unit[plan.seeds][:, None]
+    direct = network_on_patches(model, unit, plan)
     # The pipeline's xyz graphs come from the Rust KD-tree, the reference's from brute force:
     # a near-tied k-th neighbour may swap for a few points (as float32 rounding can also do).
     assert_mostly_close(values, direct, 1.0)
@@ -122,8 +151,8 @@ def test_normalize_uses_float64_for_large_coordinates(cloud, model):
 def test_small_cloud_is_one_patch(cloud, model):
     small = cloud[:150]
     plan = pipeline.plan_patches(pipeline.normalize(small)[0], PATCH, 6)
-    assert plan.indices.shape == (1, 150)
-    assert run(small, model).shape == small.shape
+    assert plan.indices.shape == (1, 150) and plan.seeds.tolist() == [0]
+    assert_mostly_close(run(small, model), oracle(small, model), _radius(small))
 
 
 def test_too_few_points(model):
@@ -164,7 +193,9 @@ def test_coverage_of_isolated_points(model):
     covered[plan.indices.ravel()] = True
     assert covered.all() and plan.num_patches > plan.num_fps_seeds
     out = ipfn_fast.denoise(points, model, patch_size=PATCH, seed_k=0.5, device="cpu")
-    assert out.shape == points.shape and np.isfinite(out).all()
+    # The isolated points are filtered by the patches added for them, like every other point.
+    expected = oracle(points, model, seed_k=0.5)
+    assert_mostly_close(out, expected, _radius(points))
 
 
 def test_external_iterations_rerun_on_the_output(cloud, model):
@@ -175,13 +206,22 @@ def test_external_iterations_rerun_on_the_output(cloud, model):
 
 def test_without_stitching(cloud, model):
     out = run(cloud, model, stitching=False)
-    assert out.shape == cloud.shape and np.isfinite(out).all()
+    assert out.shape == cloud.shape
+    # FPS of the union of all filtered patches: every row is one of the union's points, and
+    # no point is taken twice.
+    unit, norm = pipeline.normalize(cloud)
+    plan = pipeline.plan_patches(unit, PATCH, 6)
+    union = norm.restore(pipeline.filter_patches(model.fuse(), unit, plan).reshape(-1, 3))
+    from ipfn_fast import ops
+
+    _, dist = ops.KDTree(union.astype(np.float32)).nearest(out.astype(np.float32))
+    assert np.sqrt(dist).max() < 1e-5 * norm.scale
+    assert len(np.unique(out, axis=0)) == len(out)
 
 
 def test_weight_support_option(cloud, model):
-    paper = run(cloud, model)
     code = run(cloud, model, weight_support=1.0)
-    assert paper.shape == code.shape
+    assert_mostly_close(code, oracle(cloud, model, support=1.0), _radius(cloud))
     with pytest.raises(ValueError, match="weight_support"):
         run(cloud, model, weight_support=0)
 
@@ -224,10 +264,30 @@ def test_saved_model_by_path(cloud, model, tmp_path):
     np.testing.assert_array_equal(run(cloud, str(tmp_path / "w.safetensors")), run(cloud, model))
 
 
-# GPU test: skipped on machines without CUDA (the CI runner); benches/gpu_check.py runs the
-# full-size comparison on a GPU machine.
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda_matches_cpu(cloud, model):
-    cpu = run(cloud, model)
-    gpu = ipfn_fast.denoise(cloud, model, patch_size=PATCH, device="cuda")
-    assert_mostly_close(gpu, cpu, pipeline.normalize(cloud)[1].scale)
+def test_concurrent_calls_agree_and_leave_thread_settings_alone(cloud, model):
+    """denoise runs its CPU workers in threads of its own: calls from several threads at
+    once give the serial result, and no caller's torch thread count changes."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    expected = run(cloud, model, num_threads=2)
+    before = torch.get_num_threads()
+
+    def call(_):
+        threads_before = torch.get_num_threads()
+        out = run(cloud, model, num_threads=2)
+        return out, threads_before == torch.get_num_threads()
+
+    with ThreadPoolExecutor(3) as pool:
+        results = list(pool.map(call, range(3)))
+    assert torch.get_num_threads() == before
+    for out, unchanged in results:
+        assert unchanged
+        np.testing.assert_array_equal(out, expected)
+
+
+def test_the_result_does_not_depend_on_units_or_position(cloud, model):
+    """Patches are scaled to the model's patch radius and the cloud to its unit sphere:
+    millimetres shifted to UTM coordinates filter to the same points."""
+    base = run(cloud.astype(np.float64), model)
+    moved = run(cloud.astype(np.float64) * 1000.0 + np.array([4.9e6, 5.2e6, 300.0]), model)
+    assert_mostly_close((moved - np.array([4.9e6, 5.2e6, 300.0])) / 1000.0, base, _radius(cloud))

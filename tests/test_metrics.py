@@ -119,11 +119,33 @@ def test_unnormalised_pointwise_is_in_input_units():
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 60), st.integers(1, 60))
+@given(st.integers(0, 2**31 - 1), st.integers(1, 60), st.integers(2, 60))
 def test_chamfer_property(seed, n, m):
     rng = np.random.default_rng(seed)
     pred, gt = rng.random((n, 3)), rng.random((m, 3))
     assert chamfer_distance(pred, gt) == pytest.approx(_brute_cd(pred, gt), rel=1e-6, abs=1e-15)
+
+
+def test_one_normalisation_for_coincident_points():
+    """Every unit-sphere user (metrics, pipeline, noise estimate, geometry) refuses a cloud
+    without extent the same way: a ValueError naming the argument."""
+    from ipfn_fast import geometry, pipeline
+    from ipfn_fast.noise import estimate_noise
+
+    same = np.ones((10, 3))
+    with pytest.raises(ValueError, match="gt must not all be identical"):
+        chamfer_distance(np.zeros((3, 3)), same)
+    with pytest.raises(ValueError, match="points must not all be identical"):
+        unit_sphere_transform(same)
+    with pytest.raises(ValueError, match="points must not all be identical"):
+        pipeline.normalize(same)
+    with pytest.raises(ValueError, match="cloud must not all be identical"):
+        geometry.unit_sphere(same, "cloud")
+    with pytest.raises(ValueError, match="identical"):
+        estimate_noise(same)
+    verts = np.zeros((3, 3))
+    with pytest.raises(ValueError, match="vertices must not all be identical"):
+        point_to_mesh_distance(np.ones((4, 3)), verts, np.array([[0, 1, 2]]))
 
 
 def test_identical_clouds_and_threads_agree():

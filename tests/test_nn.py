@@ -6,13 +6,10 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from _paths import SHARED
 from ipfn_fast import ops
 from ipfn_fast.nn import PRESETS, DynamicEdgeConv, IterativePFN, ModelConfig, config_from_preset
 from ipfn_fast.nn.fast import FastIterativePFN, fast_graph, fold_batch_norm
 from ipfn_fast.nn.layers import knn_graph
-
-MESH = f"{SHARED}/data/meshes/fertility.obj"
 
 
 def randomize_batch_norm(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
@@ -35,9 +32,9 @@ def make_model(preset: str, seed: int = 0, **overrides) -> IterativePFN:
 
 
 def real_patch(num_points: int = 1000, noise: float = 0.01, seed: int = 0) -> torch.Tensor:
-    """The ``num_points`` nearest neighbours of point 0 of a noisy sampled mesh, seed-centred,
-    in unit-sphere units: what the pipeline feeds the network."""
-    mesh = trimesh.load(MESH, force="mesh")
+    """The ``num_points`` nearest neighbours of point 0 of a noisy sampled surface (a procedural
+    torus), seed-centred, in unit-sphere units: what the pipeline feeds the network."""
+    mesh = trimesh.creation.torus(1.0, 0.4, major_sections=64, minor_sections=32)
     pts, _ = trimesh.sample.sample_surface(mesh, 4 * num_points, seed=seed)
     pts = np.asarray(pts)
     pts = pts - (pts.max(0) + pts.min(0)) / 2
@@ -246,14 +243,3 @@ def test_training_gradients_flow_through_the_chain():
     outs = model(x, return_all=True)
     sum(o.square().sum() for o in outs).backward()
     assert model.iteration_modules[0].convs[0].edge1.weight.grad is not None
-
-
-# GPU test: the CI machine has no GPU, so this skips there; benches/gpu_check.py covers the
-# GPU end to end on a machine that has one.
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_fast_path_on_cuda_matches_cpu():
-    model = make_model("lite")
-    x = 0.1 * torch.randn(2, 300, 3)
-    cpu = model.fuse()(x)
-    gpu = model.fuse().to("cuda")(x.cuda()).cpu()
-    assert (gpu - cpu).abs().max().item() < 1e-4

@@ -64,6 +64,16 @@ def test_fps_parity(points, n, start):
     np.testing.assert_array_equal(out, ref.farthest_point_sampling_naive(points, n, start))
 
 
+@settings(max_examples=60, deadline=None)
+@given(clouds(1, 200), st.integers(1, 60), st.integers(0, 199))
+def test_kdtree_fps_equals_free_function(points, n, start):
+    n, start = min(n, len(points)), start % len(points)
+    out = ipfn_fast.KDTree(points).farthest_point_sampling(n, start=start)
+    assert out.dtype == np.int64 and out.shape == (n,)
+    np.testing.assert_array_equal(out, ipfn_fast.farthest_point_sampling(points, n, start=start))
+    np.testing.assert_array_equal(out, ref.farthest_point_sampling_naive(points, n, start))
+
+
 @settings(max_examples=50, deadline=None)
 @given(clouds(1, 150), st.integers(1, 60), st.data())
 def test_build_patches_parity(points, p, data):
@@ -174,6 +184,24 @@ def test_fps_exact_on_surface_cloud():
     out = ipfn_fast.farthest_point_sampling(pts, 120, start=0)
     np.testing.assert_array_equal(out, ref.farthest_point_sampling_naive(pts, 120, 0))
     assert len(np.unique(out)) == 120
+
+
+def test_kdtree_fps_reuses_the_tree():
+    # A tree queried before and after sampling; duplicates (every point twice) make ties.
+    base = smooth(3000, seed=5)
+    pts = np.concatenate([base, base[::-1]])
+    tree = ipfn_fast.KDTree(pts)
+    before = tree.query(pts[:3], 8)
+    for start in (0, 1, 5999):
+        out = tree.farthest_point_sampling(200, start=start)
+        np.testing.assert_array_equal(out, ipfn_fast.farthest_point_sampling(pts, 200, start))
+        np.testing.assert_array_equal(out, ref.farthest_point_sampling_naive(pts, 200, start))
+    after = tree.query(pts[:3], 8)
+    for a, b in zip(before, after, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # All points identical: every later sample is the lowest index, 0.
+    same = ipfn_fast.KDTree(np.zeros((10, 3), np.float32))
+    np.testing.assert_array_equal(same.farthest_point_sampling(3, start=4), [4, 0, 0])
 
 
 def test_stitch_full_pipeline_deterministic():
@@ -312,6 +340,11 @@ def test_bad_points(call, bad, word):
         (lambda: ipfn_fast.farthest_point_sampling(P, 0), "n must be between"),
         (lambda: ipfn_fast.farthest_point_sampling(P, 3, start=50), "start must lie"),
         (lambda: ipfn_fast.farthest_point_sampling(P, 3, start=-1), "start must lie"),
+        (lambda: ipfn_fast.KDTree(P).farthest_point_sampling(51), "n must be between"),
+        (lambda: ipfn_fast.KDTree(P).farthest_point_sampling(0), "n must be between"),
+        (lambda: ipfn_fast.KDTree(P).farthest_point_sampling(2.0), "n must be an integer"),
+        (lambda: ipfn_fast.KDTree(P).farthest_point_sampling(3, start=50), "start must lie"),
+        (lambda: ipfn_fast.KDTree(P).farthest_point_sampling(3, start=-1), "start must lie"),
         (
             lambda: ipfn_fast.build_patches(P, [0, 50], 5),
             r"seed_indices must lie in \[0, 50\), got index 50",
@@ -403,6 +436,10 @@ def test_rust_rechecks_arguments():
         core.farthest_point_sampling(np.asfortranarray(P), 2)
     with pytest.raises(ValueError, match="n must be between"):
         core.farthest_point_sampling(P, 0)
+    with pytest.raises(ValueError, match="n must be between"):
+        core.KDTree(P).farthest_point_sampling(51)
+    with pytest.raises(ValueError, match="start must lie"):
+        core.KDTree(P).farthest_point_sampling(2, 50)
     with pytest.raises(ValueError, match="support"):
         core.patch_weights(np.zeros((2, 2), np.float32), -1.0)
     with pytest.raises(ValueError, match="k must be between"):

@@ -1,16 +1,18 @@
-"""Training: the adaptive-target loss, the patch sampler, and exact checkpoint resume."""
+"""Training: the adaptive-target loss, the training distribution, the patch sampler, bf16,
+and exact one-file checkpoint resume."""
 
 from __future__ import annotations
-
-import json
 
 import numpy as np
 import pytest
 import torch
 import trimesh
 from ipfn_fast import train as T
+from ipfn_fast.geometry import PATCH_RADIUS
 from ipfn_fast.nn import config_from_preset
-from safetensors.torch import load_file
+from ipfn_fast.train.checkpoint import read_checkpoint
+from ipfn_fast.train.data import add_training_noise, draw_sigma
+from safetensors import safe_open
 
 TINY = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16, decoder_widths=(8,))
 
@@ -18,15 +20,17 @@ TINY = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16, deco
 @pytest.fixture(scope="module")
 def tiny_mesh(tmp_path_factory):
     path = tmp_path_factory.mktemp("mesh") / "ico.obj"
-    trimesh.creation.icosphere(subdivisions=2).export(path)
+    trimesh.creation.icosphere(subdivisions=3).export(path)
     return path
 
 
-def _trainer(tiny_mesh, run_dir, **overrides):
+def _trainer(tiny_mesh, run_dir, samplings=("poisson",), model=TINY, **overrides):
+    overrides.setdefault("precision", "float32")
     cfg = T.TrainConfig(patch_size=64, batch_size=2, lr=1e-3, patches_per_cloud=4, streams=2,
                         val_every=10**6, checkpoint_every=10**6, **overrides)
-    bank = T.CloudBank([tiny_mesh], resolutions=(400,), cache_dir=run_dir / "cache")
-    return T.Trainer(TINY, cfg, bank, run_dir)
+    bank = T.CloudBank([tiny_mesh], resolutions=(400,), cache_dir=run_dir / "cache",
+                       samplings=samplings)
+    return T.Trainer(model, cfg, bank, run_dir)
 
 
 def test_target_sigmas_follow_the_schedule():
@@ -52,19 +56,82 @@ def test_loss_is_zero_on_the_clean_surface_and_positive_off_it():
     assert float(loss) == 0.0 and per_module == [0.0]
     off = perfect + 0.05
     loss, _ = T.adaptive_loss([off], noisy, clean, weights, np.zeros(2), np.random.default_rng(1))
-    assert float(loss) > 0
+    # Every point is 0.05 off on each axis: the weighted squared error is 3 * 0.05^2.
+    assert float(loss) == pytest.approx(3 * 0.05**2, rel=1e-5)
 
 
-def test_patches_are_centred_and_weighted(tiny_mesh, tmp_path):
+def test_clean_input_has_the_identity_as_its_target():
+    """sigma0 = 0 (a clean training patch): every adaptive target is the input itself, so any
+    displacement is penalised and leaving the patch alone costs nothing."""
+    g = np.random.default_rng(2)
+    clean = torch.from_numpy(g.normal(size=(1, 40, 3)).astype(np.float32))
+    weights = torch.full((1, 40), 1 / 40)
+    outputs = [clean.clone() for _ in range(4)]
+    _, per_module = T.adaptive_loss(outputs, clean, clean, weights, np.zeros(1),
+                                       np.random.default_rng(0))
+    assert per_module == [0.0] * 4
+    moved = [clean + 0.01 * (t + 1) for t in range(4)]
+    assert T.adaptive_loss(moved, clean, clean, weights, np.zeros(1), np.random.default_rng(0))[0] > 0
+
+
+def test_noise_mixture_has_clean_low_and_main_shares():
+    cfg = T.TrainConfig()
+    sigmas = np.array([draw_sigma(np.random.default_rng([7, i]), cfg) for i in range(4000)])
+    assert abs((sigmas == 0).mean() - cfg.clean_share) < 0.02
+    low = (sigmas > 0) & (sigmas < cfg.low_sigma_range[1])
+    assert abs(low.mean() - cfg.low_share) < 0.03
+    assert sigmas.max() <= cfg.sigma_range[1] and sigmas[sigmas > 0].min() >= cfg.low_sigma_range[0]
+
+
+def test_range_noise_lies_along_one_direction_with_the_same_variance():
+    clean = np.zeros((20000, 3))
+    rng = np.random.default_rng(3)
+    noisy = add_training_noise(clean, 0.01, rng, range_noise_share=1.0)
+    s = np.linalg.svd(noisy - noisy.mean(0), compute_uv=False)
+    assert s[1] / s[0] < 1e-9  # rank one: all offsets along the viewing direction
+    assert np.mean((noisy**2).sum(1)) == pytest.approx(3 * 0.01**2, rel=0.05)
+    iso = add_training_noise(clean, 0.01, np.random.default_rng(3), range_noise_share=0.0)
+    assert np.std(iso, axis=0) == pytest.approx([0.01] * 3, rel=0.05)
+    assert np.array_equal(add_training_noise(clean + 1, 0.0, rng, 1.0), clean + 1)
+
+
+def test_bank_holds_every_sampling_pattern(tiny_mesh, tmp_path):
+    bank = T.CloudBank([tiny_mesh], resolutions=(500,), cache_dir=tmp_path,
+                       samplings=("poisson", "uniform", "uneven", "scanline"))
+    for sampling, clouds in bank.clouds.items():
+        assert len(clouds) == 1 and clouds[0].shape == (500, 3), sampling
+        # Every sample lies on the (unit-sphere) icosphere.
+        np.testing.assert_allclose(np.linalg.norm(clouds[0], axis=1), 1.0, atol=0.03)
+    # Cached samples load back identically.
+    again = T.CloudBank([tiny_mesh], resolutions=(500,), cache_dir=tmp_path,
+                        samplings=("scanline",))
+    np.testing.assert_array_equal(again.clouds["scanline"][0], bank.clouds["scanline"][0])
+
+
+def test_patches_are_centred_scaled_and_weighted(tiny_mesh, tmp_path):
     trainer = _trainer(tiny_mesh, tmp_path)
     noisy, clean, weights, sigma0 = trainer.sampler.patch(5)
     assert noisy.shape == (64, 3) and clean.shape == (77, 3)
     np.testing.assert_allclose(noisy[0], 0, atol=1e-7)  # the seed is the first point
+    # Scaled as at inference: the farthest member lies at the model's patch radius.
+    assert np.linalg.norm(noisy, axis=1).max() == pytest.approx(PATCH_RADIUS, rel=1e-5)
     assert weights.argmax() == 0 and abs(weights.sum() - 1) < 1e-5
-    assert 0.005 * 0.8 <= sigma0 <= 0.02 * 1.2
+    assert sigma0 >= 0
     # The stream is a pure function of the index: a fresh sampler gives the same patch.
     again = _trainer(tiny_mesh, tmp_path).sampler.patch(5)
     np.testing.assert_array_equal(noisy, again[0])
+
+
+def test_legacy_models_see_unscaled_patches(tiny_mesh, tmp_path):
+    legacy = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16,
+                                decoder_widths=(8,), patch_radius=None)
+    noisy = _trainer(tiny_mesh, tmp_path, model=legacy).sampler.patch(5)[0]
+    scaled = _trainer(tiny_mesh, tmp_path).sampler.patch(5)[0]
+    # A 64-point patch of a 400-point unit sphere: radius about 0.7 in unit-sphere units,
+    # the same points as the scaled patch, only larger.
+    radius = np.linalg.norm(noisy, axis=1).max()
+    assert radius > 2 * PATCH_RADIUS
+    np.testing.assert_allclose(noisy, scaled * radius / PATCH_RADIUS, atol=1e-6)
 
 
 def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
@@ -76,38 +143,82 @@ def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
 
 def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path):
     torch.set_num_threads(1)
-    trainer = _trainer(tiny_mesh, tmp_path, identity_start=False)  # random start: big loss
+    trainer = _trainer(tiny_mesh, tmp_path, identity_start=False, clean_share=0.0)
     losses = [trainer.train_step()[0] for _ in range(40)]
     assert np.mean(losses[-8:]) < 0.7 * np.mean(losses[:8])
 
 
-def test_checkpoint_resumes_to_the_same_state(tiny_mesh, tmp_path):
+def test_precision_choice():
+    cpu = torch.device("cpu")
+    assert T.resolve_precision("float32", cpu) == torch.float32
+    assert T.resolve_precision("bfloat16", cpu) == torch.bfloat16
+    expected = torch.bfloat16 if T.bf16_supported(cpu) else torch.float32
+    assert T.resolve_precision("auto", cpu) == expected
+    with pytest.raises(ValueError, match="precision"):
+        T.TrainConfig(precision="float16")
+
+
+def test_bf16_steps_track_float32(tiny_mesh, tmp_path):
+    """bf16 autocast changes rounding only: the same data, losses within a few percent."""
     torch.set_num_threads(1)
-    a = _trainer(tiny_mesh, tmp_path / "a")
+    runs = {}
+    for precision in ("float32", "bfloat16"):
+        trainer = _trainer(tiny_mesh, tmp_path / precision, identity_start=False,
+                           precision=precision)
+        assert trainer.autocast_dtype == getattr(torch, precision)
+        runs[precision] = [trainer.train_step()[0] for _ in range(3)]
+    np.testing.assert_allclose(runs["bfloat16"], runs["float32"], rtol=0.1)
+
+
+def test_checkpoint_is_one_file_and_resumes_to_the_same_state(tiny_mesh, tmp_path):
+    torch.set_num_threads(1)
+    a = _trainer(tiny_mesh, tmp_path / "a", samplings=("poisson", "scanline"))
     for _ in range(3):
         a.train_step()
     a.save()
     later = [a.train_step()[0] for _ in range(2)]
+    assert sorted(p.name for p in (tmp_path / "a").iterdir() if p.is_file()) == \
+        ["checkpoint.safetensors"]
 
-    b = _trainer(tiny_mesh, tmp_path / "a")
+    b = _trainer(tiny_mesh, tmp_path / "a", samplings=("poisson", "scanline"))
     assert b.load() and b.step == 3
     resumed = [b.train_step()[0] for _ in range(2)]
     assert resumed == later
     for (name, pa), (_, pb) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
         assert torch.equal(pa, pb), name
-    meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
+    _, meta = read_checkpoint(tmp_path / "a" / "checkpoint.safetensors")
     assert meta["samples_seen"] == 6 and meta["model_config"]["k"] == 8
 
     import ipfn_fast
 
-    exported = T.export_checkpoint(tmp_path / "a", tmp_path / "w.safetensors")
+    exported = T.export_checkpoint(tmp_path / "a" / "checkpoint.safetensors",
+                                   tmp_path / "w.safetensors")
     loaded = ipfn_fast.load_model(exported)
     assert loaded.config == TINY
     # The exported weights are the checkpoint's (step 3), not a's current ones (step 5).
-    c = _trainer(tiny_mesh, tmp_path / "a")
+    c = _trainer(tiny_mesh, tmp_path / "a", samplings=("poisson", "scanline"))
     c.load()
     for (name, pa), (_, pb) in zip(c.model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(pa, pb), name
+
+
+def test_init_from_weights_starts_a_new_run(tiny_mesh, tmp_path):
+    import ipfn_fast
+
+    source = _trainer(tiny_mesh, tmp_path / "src", identity_start=False)
+    source.train_step()
+    ipfn_fast.save_model(source.model, tmp_path / "w.safetensors")
+    fresh = _trainer(tiny_mesh, tmp_path / "new")
+    fresh.init_weights_from(tmp_path / "w.safetensors")
+    for (name, pa), (_, pb) in zip(source.model.state_dict().items(),
+                                   fresh.model.state_dict().items()):
+        assert torch.equal(pa, pb), name
+    fresh.train_step()
+    with pytest.raises(ValueError, match="new run"):
+        fresh.init_weights_from(tmp_path / "w.safetensors")
+    other = _trainer(tiny_mesh, tmp_path / "other", model=config_from_preset("lite"))
+    with pytest.raises(ValueError, match="architecture"):
+        other.init_weights_from(tmp_path / "w.safetensors")
 
 
 def test_set_lr_on_resume_is_used_and_saved(tiny_mesh, tmp_path):
@@ -129,18 +240,21 @@ def test_set_lr_on_resume_is_used_and_saved(tiny_mesh, tmp_path):
 
 
 def test_snapshots_and_their_average(tiny_mesh, tmp_path):
+    import json
+
     import ipfn_fast
 
     a = _trainer(tiny_mesh, tmp_path, snapshot_every=2)
     a.run(4, progress=False)
     snaps = sorted((tmp_path / "snapshots").glob("step_*.safetensors"))
     assert [p.name for p in snaps] == ["step_000002.safetensors", "step_000004.safetensors"]
-    assert "optim.state" not in " ".join(load_file(str(snaps[0])))  # model only
+    with safe_open(str(snaps[0]), framework="pt") as handle:
+        assert not any(k.startswith("optim.") for k in handle.keys())  # noqa: SIM118
     with pytest.raises(ValueError, match="snapshot"):
         _trainer(tiny_mesh, tmp_path).load("snapshots/step_000002")
     out = T.average_checkpoints(snaps, tmp_path / "avg.safetensors")
     avg = ipfn_fast.load_model(out).state_dict()
-    one, two = (load_file(str(p)) for p in snaps)
+    one, two = (read_checkpoint(p)[0] for p in snaps)
     for name, value in avg.items():
         if value.is_floating_point():
             torch.testing.assert_close(value, (one[f"model.{name}"] + two[f"model.{name}"]) / 2)
@@ -166,27 +280,38 @@ def test_trains_from_clean_point_clouds(tmp_path):
     path = tmp_path / "sphere.xyz"
     np.savetxt(path, cloud)
     bank = T.CloudBank([path])
-    assert len(bank.clouds) == 1 and bank.clouds[0].shape == (600, 3)
+    assert len(bank.all_clouds()) == 1 and bank.all_clouds()[0].shape == (600, 3)
     cfg = T.TrainConfig(patch_size=64, batch_size=2, checkpoint_every=10**6, val_every=10**6)
     trainer = T.Trainer(TINY, cfg, bank, tmp_path / "run")
     loss, per_module = trainer.train_step()
     assert np.isfinite(loss) and len(per_module) == TINY.num_modules
 
 
-def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path):
+def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
+    from ipfn_fast import cli
+
     val_mesh = tmp_path / "torus.obj"
     trimesh.creation.torus(1.0, 0.4, major_sections=24, minor_sections=12).export(val_mesh)
     out = tmp_path / "run"
     weights = tmp_path / "w.safetensors"
-    code = T.main(["--meshes", str(tiny_mesh), "--val", str(val_mesh), "--out", str(out),
-                   "--preset", "lite", "--resolutions", "400", "--patch-size", "64",
-                   "--batch-size", "2", "--steps", "2", "--val-every", "2", "--threads", "1",
-                   "--export", str(weights), "--no-progress"])
+    code = cli.main(["train", "--meshes", str(tiny_mesh), "--val", str(val_mesh), "--out",
+                     str(out), "--preset", "lite", "--resolutions", "400", "--patch-size", "64",
+                     "--batch-size", "2", "--steps", "2", "--val-every", "2", "--threads", "1",
+                     "--val-points", "600",
+                     "--samplings", "poisson,scanline", "--precision", "float32",
+                     "--export", str(weights), "--no-progress"])
     assert code == 0
     rows = (out / "log.csv").read_text().strip().splitlines()
-    assert rows[0].startswith("step,") and rows[-1].split(",")[-1] != ""  # validated at step 2
+    header, last = rows[0].split(","), rows[-1].split(",")
+    assert header[-3:] == ["val_score", "val_cd_poisson@0.015", "val_cd_scanline@0.0025"]
+    assert float(last[-3]) > 0 and float(last[-1]) > 0  # validated at step 2
     assert weights.exists() and weights.with_suffix(".json").exists()
     import ipfn_fast
 
     model = ipfn_fast.load_model(weights)
     assert model.config == config_from_preset("lite")
+    # A user error is one line and exit status 2, like every other command.
+    capsys.readouterr()
+    assert cli.main(["train", "--meshes", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "missing" in err

@@ -1,8 +1,10 @@
-"""Naive, obviously-correct versions of the kernels in :mod:`ipfn_fast.ops`: test oracles.
+"""Naive oracles for tests: obviously-correct versions of the kernels in :mod:`ipfn_fast.ops`.
 
-They use the same float32 expression for squared distances as the Rust core,
-``dx*dx + dy*dy + dz*dz``, and the same tie rule, ``(squared distance, index)``
-lexicographic order, so results can be compared exactly. Small sizes only: O(N*M) memory.
+Like PyTorch3D's ``_naive`` ops, nothing in the package calls them; the tests (and the
+benchmarks, as a reference point) compare the Rust kernels against them. They use the same
+float32 expression for squared distances as the Rust core, ``dx*dx + dy*dy + dz*dz``, and
+the same tie rule, ``(squared distance, index)`` lexicographic order, so results can be
+compared exactly. Small sizes only: O(N*M) memory.
 """
 
 from __future__ import annotations

@@ -32,9 +32,38 @@ def denoise(points: np.ndarray, **kwargs) -> np.ndarray:
     """Calls :func:`ipfn_fast.denoise` (looked up at call time; tests may replace this)."""
     import ipfn_fast
 
-    if not hasattr(ipfn_fast, "denoise"):
-        raise CliError("ipfn_fast.denoise is not available in this build")
     return ipfn_fast.denoise(points, **kwargs)
+
+
+_DEVICE_KINDS = ("cpu", "cuda", "mps", "xpu")
+
+
+def _check_device(device: str | None) -> str | None:
+    """Validates ``--device`` before any work: a known kind (``cpu``, ``cuda``, ``cuda:N``,
+    ``mps``, ``xpu``) that this machine has. The syntax and "no NVIDIA driver here" are
+    decided without importing torch (seconds on a cold start); the rest asks torch."""
+    if device is None:
+        return None
+    kind, _, index = device.partition(":")
+    if kind not in _DEVICE_KINDS or (index and not index.isdigit()) or device.endswith(":"):
+        raise CliError(f"--device: unknown device {device!r}; use cpu, cuda, cuda:N, mps or xpu")
+    if kind == "cpu":
+        return device
+    if kind == "cuda" and not Path("/proc/driver/nvidia").exists() and sys.platform == "linux":
+        raise CliError(f"--device {device}: no CUDA GPU on this machine (no NVIDIA driver); "
+                       "use --device cpu or leave --device out")
+    import torch
+
+    backend = getattr(torch, kind, None)
+    available = bool(backend is not None and backend.is_available())
+    if kind == "mps":
+        available = bool(torch.backends.mps.is_available())
+    if not available:
+        raise CliError(f"--device {device}: this torch build or machine has no {kind} device; "
+                       "use --device cpu or leave --device out")
+    if index and kind in ("cuda", "xpu") and int(index) >= backend.device_count():
+        raise CliError(f"--device {device}: only {backend.device_count()} {kind} device(s)")
+    return device
 
 
 def _load_model(weights: str | None):
@@ -44,7 +73,10 @@ def _load_model(weights: str | None):
 
     if not Path(weights).is_file():
         raise CliError(f"{weights}: no such weights file")
-    return ipfn_fast.load_model(weights)
+    try:
+        return ipfn_fast.load_model(weights)
+    except Exception as err:  # noqa: BLE001 - safetensors and JSON raise many types
+        raise CliError(f"{weights}: cannot load weights ({type(err).__name__}: {err})") from None
 
 
 def _check_output(out: Path, source: Path | None, force: bool) -> None:
@@ -63,11 +95,24 @@ def _cmd_denoise(args) -> int:
             raise CliError("with --example give exactly one path: the output file")
         src, out = EXAMPLE_PATH, Path(args.paths[0])
     else:
+        if args.save_example:
+            raise CliError("--save-example goes with --example")
         if len(args.paths) != 2:
             raise CliError("denoise needs IN and OUT (or --example OUT)")
         src, out = Path(args.paths[0]), Path(args.paths[1])
     _check_output(out, src, args.force)
+    if args.save_example:
+        _check_output(Path(args.save_example), src, args.force)
+        if Path(args.save_example).resolve() == out.resolve():
+            raise CliError(f"{out}: --save-example and the output are the same file")
+    device = _check_device(args.device)
+    if args.weights is not None and not Path(args.weights).is_file():
+        raise CliError(f"{args.weights}: no such weights file")
     cloud = read_points(src)
+    if args.save_example:
+        # The bundled input, in any format, for trying the Python API on a real file.
+        write_points(args.save_example, cloud, force=args.force)
+        print(f"wrote the noisy example input to {args.save_example}")
     # Probe the writer's extension before the (long) denoising run.
     from ipfn_fast.io import SUPPORTED_EXTENSIONS
 
@@ -80,19 +125,22 @@ def _cmd_denoise(args) -> int:
     xyz = cloud.xyz
     finite = np.isfinite(xyz).all(axis=1)
     start = time.perf_counter()
-    filtered = np.asarray(
-        denoise(
-            xyz,
-            model=model,
-            patch_size=args.patch_size,
-            seed_k=args.seed_k,
-            niters=args.niters,
-            device=args.device,
-            progress=not args.no_progress,
-            nan_policy="keep",
-        ),
-        dtype=np.float64,
-    )
+    try:
+        filtered = np.asarray(
+            denoise(
+                xyz,
+                model=model,
+                patch_size=args.patch_size,
+                seed_k=args.seed_k,
+                niters=args.niters,
+                device=device,
+                progress=not args.no_progress,
+                nan_policy="keep",
+            ),
+            dtype=np.float64,
+        )
+    except ValueError as err:  # the library names the argument; add the file
+        raise CliError(f"{src}: {err}") from None
     seconds = time.perf_counter() - start
     if filtered.shape != xyz.shape:
         raise CliError(f"denoise returned shape {filtered.shape}; expected {xyz.shape}")
@@ -110,6 +158,8 @@ def _cmd_info(args) -> int:
     cloud = read_points(args.file)
     xyz = cloud.xyz
     finite = np.isfinite(xyz).all(axis=1)
+    if not finite.any():
+        raise CliError(f"{args.file}: no finite points")
     meta = cloud.meta
     print(f"file:       {args.file}")
     print(f"format:     {meta.get('format')}")
@@ -181,6 +231,11 @@ def _cmd_eval(args) -> int:
         noise = [parse_noise_spec(s) for s in args.noise.split(",") if s.strip()]
     except ValueError as err:
         raise CliError(f"--noise: {err}") from None
+    from ipfn_fast.sampling import SAMPLINGS
+
+    samplings = [m.strip() for m in args.sampling.split(",") if m.strip()]
+    if not samplings or any(m not in SAMPLINGS for m in samplings):
+        raise CliError(f"--sampling must be among {', '.join(SAMPLINGS)}; got {args.sampling!r}")
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     jet_ks = _int_list(args.jet_k, "--jet-k")
     try:
@@ -197,6 +252,7 @@ def _cmd_eval(args) -> int:
         seed=args.seed,
         out_dir=args.out,
         figures_dir=args.figures,
+        samplings=samplings,
         min_triangle_area=args.min_triangle_area,
         log=None if args.quiet else (lambda line: print(line, file=sys.stderr)),
     )
@@ -206,15 +262,24 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _version() -> str:
+    from ipfn_fast import __version__
+
+    return __version__
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ipfn-fast", description="IterativePFN point-cloud denoising (fast Rust core)."
     )
+    parser.add_argument("--version", action="version", version=f"ipfn-fast {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("denoise", help="denoise a point-cloud file")
     d.add_argument("paths", nargs="+", metavar="IN OUT", help="input and output files")
     d.add_argument("--example", action="store_true", help="use the bundled noisy example as IN")
+    d.add_argument("--save-example", metavar="NOISY", default=None,
+                   help="with --example: also write the bundled noisy input to NOISY")
     d.add_argument("--niters", type=int, default=1, help="outer iterations (default 1)")
     d.add_argument("--patch-size", type=int, default=1000, help="points per patch (default 1000)")
     d.add_argument("--seed-k", type=int, default=6, help="patch seeds factor (default 6)")
@@ -229,6 +294,9 @@ def _parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="run the paper's evaluation protocol on meshes")
     e.add_argument("--meshes", required=True, help="directory of meshes (.obj .off .ply .stl)")
     e.add_argument("--resolutions", default="10000,50000")
+    e.add_argument("--sampling", default="poisson",
+                   help="comma-separated sampling patterns: poisson (the paper's), uniform, "
+                        "uneven, scanline")
     e.add_argument("--noise", default="gaussian:0.01,gaussian:0.02,gaussian:0.025")
     e.add_argument("--methods", default="ipfn,jet,noisy")
     e.add_argument("--jet-k", default="24", help="comma-separated k values for jet smoothing")
@@ -241,7 +309,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="P2M degenerate-triangle area (5e-3 reproduces PyTorch3D >= 0.7)")  # fmt: skip
     e.add_argument("--quiet", action="store_true", help="no per-shape lines on stderr")
 
-    sub.add_parser("train", help="train a model (all further arguments go to ipfn_fast.train)")
+    sub.add_parser("train", help="train or resume a model (ipfn-fast train --help)")
     return parser
 
 
@@ -249,10 +317,19 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ipfn-fast`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":
-        # Forward everything untouched: the trainer owns its own options.
-        from ipfn_fast import train
+        # The trainer owns its options (its own parser), and shares the error handling.
+        from ipfn_fast.train.cli import build_parser, run_from_args
 
-        return int(train.main(argv[1:]) or 0)
+        try:
+            train_args = build_parser().parse_args(argv[1:])
+        except SystemExit as exit_:
+            return int(exit_.code or 0)
+        try:
+            return run_from_args(train_args)
+        except (CliError, PointCloudFileError, FileExistsError, FileNotFoundError,
+                ValueError) as err:
+            print(f"ipfn-fast: error: {err}", file=sys.stderr)
+            return EXIT_USAGE
     parser = _parser()
     try:
         args = parser.parse_args(argv)

@@ -1,9 +1,12 @@
 """Evaluation protocol of the paper (SPEC section 5), with pluggable methods.
 
-For every mesh and resolution the clean cloud is Poisson-disk sampled, then for every noise
-setting a noisy cloud is made with a fixed seed and every method filters it. Each result is
-scored by the Chamfer distance to the clean cloud and the bidirectional point-to-mesh
-distance to the mesh (both squared, on the unit sphere; tables show them x 1e5).
+For every mesh, resolution and sampling pattern the clean cloud is sampled (Poisson-disk in
+the paper; also uniform, uneven or scan-line, :func:`ipfn_fast.sampling.sample_surface`),
+then for every noise setting a noisy cloud is made with a fixed seed and every method
+filters it. Each result is scored by the Chamfer distance to the clean cloud and the
+bidirectional point-to-mesh distance to the mesh (both squared, on the unit sphere; tables
+show them x 1e5), and by the mean displacement from the noisy input (unit-sphere units),
+which is what "do no harm" means on a clean cloud (noise 0, where the input's CD is 0).
 
 A method is any callable ``points (N, 3) float64 -> (N, 3) float array``; :func:`evaluate`
 takes a dict ``name -> method`` so callers can add their own.
@@ -12,6 +15,7 @@ takes a dict ``name -> method`` so callers can add their own.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import time
 import zlib
@@ -21,9 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ipfn_fast.geometry import unit_sphere
 from ipfn_fast.metrics import chamfer_distance, point_to_mesh_distance, point_to_mesh_pointwise
 from ipfn_fast.noise import add_noise, parse_noise_spec
-from ipfn_fast.sampling import load_mesh, poisson_disk_sample
+from ipfn_fast.sampling import SAMPLINGS, load_mesh, sample_surface
 
 __all__ = [
     "TABLE_SCALE",
@@ -81,8 +86,6 @@ def ipfn_method(weights: str | None = None, **denoise_kwargs) -> Method:
     """IterativePFN through ``ipfn_fast.denoise`` (bundled weights when ``weights`` is None)."""
     import ipfn_fast
 
-    if not hasattr(ipfn_fast, "denoise"):
-        raise ImportError("ipfn_fast.denoise is not available in this build")
     model = ipfn_fast.load_model(weights) if weights is not None else None
     denoise_kwargs.setdefault("progress", False)
 
@@ -125,6 +128,8 @@ class EvalRecord:
     cd: float
     p2m: float
     seconds: float
+    sampling: str = "poisson"
+    displacement: float = 0.0  # mean |filtered - noisy|, unit-sphere units of the clean cloud
 
 
 @dataclass
@@ -140,10 +145,12 @@ class EvalResults:
         return format_table(self)
 
 
-def setting_label(resolution: int, kind: str, scale: float) -> str:
-    """Column label in the paper's style, e.g. ``10K gaussian 1%``."""
+def setting_label(resolution: int, kind: str, scale: float, sampling: str = "poisson") -> str:
+    """Column label in the paper's style, e.g. ``10K gaussian 1%`` (Poisson-disk samples) or
+    ``10K scanline gaussian 0.25%``."""
     res = f"{resolution // 1000}K" if resolution % 1000 == 0 else str(resolution)
-    return f"{res} {kind} {scale * 100:g}%"
+    pattern = "" if sampling == "poisson" else f" {sampling}"
+    return f"{res}{pattern} {kind} {scale * 100:g}%"
 
 
 def format_cell(cell: dict) -> str:
@@ -170,8 +177,14 @@ def _means(records: list[EvalRecord], methods: list[str], settings: list[str]):
                     "cd": float(np.mean([r.cd for r in rows])),
                     "p2m": float(np.mean([r.p2m for r in rows])),
                     "seconds": float(np.mean([r.seconds for r in rows])),
+                    "displacement": float(np.mean([r.displacement for r in rows])),
                     "shapes": len(rows),
                 }
+                noisy = {r.shape: r.cd for r in records if r.method == "noisy" and r.setting == s}
+                if noisy:
+                    # Shapes that come out with a higher CD than their input ("harm").
+                    means[m][s]["worse"] = int(sum(r.cd > noisy[r.shape] for r in rows
+                                                   if r.shape in noisy))
     jets = [m for m in methods if m.startswith("jet k=")]
     if len(jets) > 1:
         best: dict[str, dict[str, float]] = {}
@@ -184,10 +197,22 @@ def _means(records: list[EvalRecord], methods: list[str], settings: list[str]):
     return means
 
 
+def _markdown(header: list[str], body: list[list[str]]) -> list[str]:
+    """Lines of a Markdown table with padded columns."""
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+
+    def line(row: list[str]) -> str:
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |"
+
+    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    return [line(header), sep, *map(line, body)]
+
+
 def format_table(results: EvalResults) -> str:
-    """The paper's layout: rows = methods, columns = settings, cells 'CD / P2M' x 1e5."""
+    """The paper's layout: rows = methods, columns = settings, cells 'CD / P2M' x 1e5; then,
+    when the noisy input was scored, the do-no-harm table: shapes that came out with a
+    higher CD than their input, and the mean displacement."""
     rows = list(results.means)
-    header = ["method", *results.settings, "s/shape"]
     body = []
     for m in rows:
         cells = [m]
@@ -201,14 +226,21 @@ def format_table(results: EvalResults) -> str:
             secs.append(cell["seconds"])
         cells.append(f"{np.mean(secs):.2f}" if secs else "-")
         body.append(cells)
-    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
-
-    def line(row: list[str]) -> str:
-        return "| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |"
-
-    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    title = "CD / P2M x 1e5 (squared distances, unit sphere), mean over shapes"
-    return "\n".join([title, line(header), sep, *map(line, body)])
+    text = ["CD / P2M x 1e5 (squared distances, unit sphere), mean over shapes",
+            *_markdown(["method", *results.settings, "s/shape"], body)]
+    if "noisy" in results.means:
+        harm = []
+        for m in rows:
+            if m in ("noisy", "jet (best k)"):
+                continue
+            cells = [results.means[m].get(s) for s in results.settings]
+            harm.append([m, *("-" if c is None else
+                              f"{c.get('worse', 0)}/{c['shapes']}, {c['displacement'] * 100:.3f}%"
+                              for c in cells)])
+        title = ("shapes with a higher CD than their input / shapes, mean displacement "
+                 "(% of the unit-sphere radius)")
+        text += ["", title, *_markdown(["method", *results.settings], harm)]
+    return "\n".join(text)
 
 
 def _write_outputs(results: EvalResults, out_dir: Path, config: dict) -> None:
@@ -248,8 +280,7 @@ def _figure(path: Path, title: str, clouds: dict[str, np.ndarray], vertices, fac
         name: np.sqrt(point_to_mesh_pointwise(pts, vertices, faces)) for name, pts in clouds.items()
     }
     vmax = max(float(np.percentile(d, 99)) for d in dists.values()) or 1e-12
-    center = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
-    scale = float(np.sqrt(((vertices - center) ** 2).sum(axis=1).max())) or 1.0
+    norm = unit_sphere(vertices)
     n = len(clouds)
     fig = plt.figure(figsize=(4.2 * n, 8.4))
     # A subsample keeps the figure light; the same rows are shown for every method.
@@ -258,7 +289,7 @@ def _figure(path: Path, title: str, clouds: dict[str, np.ndarray], vertices, fac
     scatter = None
     for i, (name, pts) in enumerate(clouds.items()):
         ax = fig.add_subplot(2, n, i + 1, projection="3d")
-        p = (pts[show] - center) / scale
+        p = norm.apply(pts[show])
         scatter = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=dists[name][show], s=1.0,
                              cmap="viridis", vmin=0.0, vmax=vmax, linewidths=0)  # fmt: skip
         ax.set_title(name)
@@ -286,6 +317,7 @@ def evaluate(
     out_dir=None,
     figures_dir=None,
     *,
+    samplings: Sequence[str] = ("poisson",),
     min_triangle_area: float = 0.0,
     log: Callable[[str], None] | None = None,
 ) -> EvalResults:
@@ -293,7 +325,7 @@ def evaluate(
 
     Args:
         meshes: mesh file paths (any format trimesh reads); the stem names the shape.
-        resolutions: numbers of Poisson-disk samples per mesh, e.g. (10000, 50000).
+        resolutions: numbers of samples per mesh, e.g. (10000, 50000).
         noise_specs: ``"kind:scale"`` strings or ``(kind, scale)`` pairs, scale as a fraction
             of the unit-sphere radius (``gaussian:0.01`` = 1 %).
         methods: ``name -> callable(points (N, 3) float64) -> (N, 3)``; default: noisy only.
@@ -301,6 +333,8 @@ def evaluate(
         out_dir: if given, writes ``results.json``, ``per_shape.csv``, ``means.csv`` and
             ``table.txt`` there.
         figures_dir: if given, writes one PNG per shape and setting (heat maps + histogram).
+        samplings: sampling patterns of :data:`ipfn_fast.sampling.SAMPLINGS` ("poisson" is
+            the paper's protocol; "scanline" gives rows of points like a line scanner).
         min_triangle_area: P2M degenerate-triangle threshold (0 = exact; 5e-3 = PyTorch3D).
         log: called with one line per finished (shape, setting, method), e.g. ``print``.
 
@@ -316,6 +350,10 @@ def evaluate(
              for s in noise_specs]  # fmt: skip
     if not specs:
         raise ValueError("noise_specs must hold at least one 'kind:scale' setting")
+    samplings = list(samplings)
+    unknown = [s for s in samplings if s not in SAMPLINGS]
+    if not samplings or unknown:
+        raise ValueError(f"samplings must be among {', '.join(SAMPLINGS)}; got {samplings}")
     methods = dict(methods) if methods else {"noisy": noisy_method()}
     figures = Path(figures_dir) if figures_dir is not None else None
     if figures is not None:
@@ -325,13 +363,19 @@ def evaluate(
     for mesh_path in meshes:
         shape = Path(mesh_path).stem
         vertices, faces = load_mesh(mesh_path)
-        for res in resolutions:
-            clean = poisson_disk_sample(vertices, faces, res, seed=_stable_seed(seed, shape, res))
+        for res, sampling in itertools.product(resolutions, samplings):
+            # The Poisson-disk seed is the one of earlier versions: the paper-protocol clouds
+            # (and so the tables) stay the same.
+            seed_parts = (seed, shape, res) if sampling == "poisson" else (seed, shape, res,
+                                                                           sampling)
+            clean = sample_surface(vertices, faces, res, sampling,
+                                   seed=_stable_seed(*seed_parts))
+            radius = unit_sphere(clean).scale
             for kind, scale in specs:
-                label = setting_label(res, kind, scale)
+                label = setting_label(res, kind, scale, sampling)
                 if label not in settings:
                     settings.append(label)
-                noisy = add_noise(clean, kind, scale, seed=_stable_seed(seed, shape, res, kind,
+                noisy = add_noise(clean, kind, scale, seed=_stable_seed(*seed_parts, kind,
                                                                          repr(scale)))  # fmt: skip
                 outputs: dict[str, np.ndarray] = {}
                 for name, method in methods.items():
@@ -343,11 +387,12 @@ def evaluate(
                             f"method {name!r} returned shape {filtered.shape}; "
                             f"expected {noisy.shape}"
                         )
+                    moved = float(np.linalg.norm(filtered - noisy, axis=1).mean()) / radius
                     rec = EvalRecord(
                         shape=shape, resolution=res, noise=kind, scale=scale, setting=label,
                         method=name, cd=chamfer_distance(filtered, clean),
                         p2m=point_to_mesh_distance(filtered, vertices, faces, min_triangle_area),
-                        seconds=seconds,
+                        seconds=seconds, sampling=sampling, displacement=moved,
                     )  # fmt: skip
                     records.append(rec)
                     outputs[name] = filtered
@@ -365,6 +410,7 @@ def evaluate(
         config = {
             "meshes": [str(m) for m in meshes],
             "resolutions": resolutions,
+            "samplings": samplings,
             "noise": [f"{k}:{s:g}" for k, s in specs],
             "methods": names,
             "seed": seed,

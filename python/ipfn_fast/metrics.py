@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ipfn_fast import _core
+from ipfn_fast.geometry import unit_sphere
 
 __all__ = [
     "PUBLISHED_MIN_TRIANGLE_AREA",
@@ -71,20 +72,20 @@ def _check_area(min_triangle_area: float) -> float:
 
 
 def unit_sphere_transform(points) -> tuple[np.ndarray, float]:
-    """Unit-sphere transform of a cloud (SPEC section 1).
+    """Unit-sphere transform of a cloud (SPEC section 1): :func:`ipfn_fast.geometry.unit_sphere`.
 
     Args:
         points: (N, 3) float array, any units.
 
     Returns:
         ``(center, scale)``: center (3,) float64 = midpoint of the axis-aligned bounding box,
-        scale = largest distance of a point from that center (same units; 1.0 if the cloud
-        is a single point, so that normalising never divides by zero).
+        scale = largest distance of a point from that center (same units).
+
+    Raises:
+        ValueError: the points are all identical (no unit sphere), or not finite.
     """
-    arr = _as_points("points", points)
-    center = (arr.min(axis=0) + arr.max(axis=0)) / 2.0
-    scale = float(np.sqrt(((arr - center) ** 2).sum(axis=1).max()))
-    return center, (scale if scale > 0 else 1.0)
+    norm = unit_sphere(_as_points("points", points))
+    return norm.center, norm.scale
 
 
 def _normalise(arr: np.ndarray, center: np.ndarray, scale: float) -> np.ndarray:
@@ -103,7 +104,8 @@ def chamfer_pointwise(pred, gt, *, num_threads: int = -1) -> tuple[np.ndarray, n
     """
     p = _as_points("pred", pred)
     g = _as_points("gt", gt)
-    center, scale = unit_sphere_transform(g)
+    norm = unit_sphere(g, "gt")
+    center, scale = norm.center, norm.scale
     p, g = _normalise(p, center, scale), _normalise(g, center, scale)
     return _core.nn_sq_dists(p, g, num_threads), _core.nn_sq_dists(g, p, num_threads)
 
@@ -127,7 +129,8 @@ def _mesh_normalised(points, vertices, faces):
     v = _as_points("vertices", vertices)
     f = _as_faces(faces, v.shape[0])
     p = _as_points("points", points)
-    center, scale = unit_sphere_transform(v)
+    norm = unit_sphere(v, "vertices")
+    center, scale = norm.center, norm.scale
     return _normalise(p, center, scale), _normalise(v, center, scale), f, scale
 
 

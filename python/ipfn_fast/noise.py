@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ipfn_fast.geometry import unit_sphere
+
 __all__ = ["COV_MATRIX", "NOISE_KINDS", "add_noise", "estimate_noise", "parse_noise_spec"]
 
 #: Correlation of the non-isotropic Gaussian model; its covariance is ``s^2 * COV_MATRIX``.
@@ -18,8 +20,12 @@ NOISE_KINDS = ("gaussian", "cov", "discrete", "laplace", "uniform_ball")
 
 
 def _unit_sphere_radius(points: np.ndarray) -> float:
-    center = (points.min(axis=0) + points.max(axis=0)) / 2.0
-    return float(np.sqrt(((points - center) ** 2).sum(axis=1).max()))
+    """The unit-sphere radius (:func:`ipfn_fast.geometry.unit_sphere`); 0 for one point
+    repeated (no noise can be scaled to it; callers decide)."""
+    try:
+        return unit_sphere(points).scale
+    except ValueError:
+        return 0.0
 
 
 def add_noise(points, kind: str = "gaussian", scale: float = 0.01, seed: int = 0) -> np.ndarray:
@@ -172,11 +178,10 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         raise ValueError(f"quantile must be in (0, 1]; got {quantile}")
     if int(num_queries) < 1:
         raise ValueError(f"num_queries must be >= 1; got {num_queries}")
-    center = (arr.min(axis=0) + arr.max(axis=0)) / 2.0
     scale = _unit_sphere_radius(arr)
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
-    unit = ((arr - center) / scale).astype(np.float32)
+    unit = unit_sphere(arr).apply(arr).astype(np.float32)
     raw = _raw_noise_estimate(unit, float(radius), float(quantile), int(num_queries), int(seed),
                               num_threads)
     # Invert r = s / (1 + b s^2) on its increasing branch (s < 1 / sqrt(b) = 6 %); cap there.

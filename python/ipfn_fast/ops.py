@@ -163,6 +163,17 @@ class KDTree:
         p = _count(patch_size, "patch_size", len(self), "points")
         return self._tree.build_patches(self.points, seeds, p, self._nt(num_threads))
 
+    def farthest_point_sampling(self, n: int, start: int = 0) -> np.ndarray:
+        """Exact FPS of ``n`` of this tree's points; see :func:`farthest_point_sampling`.
+
+        Returns ``(n,)`` int64 indices into the points, the same sequence as the free
+        function (ties to the lowest index) but on this tree: no second tree is built. The
+        sampling loop is serial, so there is no ``num_threads``.
+        """
+        n = _count(n, "n", len(self), "points")
+        start = _count_index(start, "start", len(self))
+        return self._tree.farthest_point_sampling(n, start)
+
 
 def knn(points: Any, queries: Any, k: int, num_threads: int = -1) -> tuple[np.ndarray, np.ndarray]:
     """k nearest ``points: (N, 3)`` of each of ``queries: (M, 3)``, exact.
@@ -186,7 +197,9 @@ def farthest_point_sampling(
     """Exact farthest point sampling of ``n`` of ``points: (N, 3)`` starting at ``start``.
 
     Returns ``(n,)`` int64: the same sequence as the brute-force O(nN) loop, ties to the
-    lowest index. Tree-accelerated (bucketed) so it is about O(N log N) in practice.
+    lowest index. Tree-accelerated (bucketed) so it is about O(N log N) in practice; it
+    builds a KD-tree, so a caller that holds a :class:`KDTree` over the same points should
+    call :meth:`KDTree.farthest_point_sampling` instead.
     """
     pts = _points(points, "points")
     n = _count(n, "n", pts.shape[0], "points")

@@ -15,7 +15,6 @@ of a huge cloud and stitch the tiles with the same argmax:
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import functools
 import math
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 
 from ipfn_fast import ops
+from ipfn_fast.geometry import Normalization, patch_scales, unit_sphere
 from ipfn_fast.nn.fast import FastIterativePFN
 from ipfn_fast.nn.model import IterativePFN
 
@@ -48,28 +48,9 @@ __all__ = [
 PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
 
 
-@dataclass(frozen=True)
-class Normalization:
-    """Unit-sphere transform ``unit = (points - center) / scale``.
-
-    Attributes:
-        center: ``(3,)`` float64, the midpoint of the axis-aligned bounding box (input units).
-        scale: float, the largest distance of a point from ``center`` (input units).
-    """
-
-    center: np.ndarray
-    scale: float
-
-    def restore(self, unit_points: np.ndarray) -> np.ndarray:
-        """``(M, 3)`` unit-sphere points -> ``(M, 3)`` float64 points in input units."""
-        return np.asarray(unit_points, dtype=np.float64) * self.scale + self.center
-
-
 def normalize(points: np.ndarray) -> tuple[np.ndarray, Normalization]:
-    """Unit-sphere normalisation in float64, then one cast to float32.
-
-    Subtracting the centre in float64 first keeps large coordinates (LiDAR eastings of
-    4.9e6 m, where float32 steps are 0.5 m) exact to float32 precision of the *extent*.
+    """Unit-sphere normalisation (:func:`ipfn_fast.geometry.unit_sphere`) in float64, then
+    one cast to float32.
 
     Args:
         points: ``(N, 3)`` finite float array, any units.
@@ -80,14 +61,8 @@ def normalize(points: np.ndarray) -> tuple[np.ndarray, Normalization]:
     Raises:
         ValueError: all points are identical (zero extent).
     """
-    pts = np.asarray(points, dtype=np.float64)
-    center = (pts.max(axis=0) + pts.min(axis=0)) / 2.0
-    centred = pts - center
-    scale = float(np.sqrt((centred * centred).sum(axis=1).max()))
-    if not scale > 0.0:
-        raise ValueError("points must not all be identical: the cloud has zero extent, so it "
-                         "cannot be normalised to the unit sphere")
-    return (centred / scale).astype(np.float32), Normalization(center, scale)
+    norm = unit_sphere(points)
+    return norm.apply(points).astype(np.float32), norm
 
 
 @dataclass
@@ -139,7 +114,8 @@ def plan_patches(unit: np.ndarray, patch_size: int = 1000, seed_k: float = 6,
         seeds = np.zeros(1, dtype=np.int64)
     else:
         num_seeds = max(1, math.floor(seed_k * n / size))
-        seeds = ops.farthest_point_sampling(unit, num_seeds, start=0, num_threads=num_threads)
+        # FPS on the KD-tree that also answers the patch queries: one tree per plan.
+        seeds = tree.farthest_point_sampling(num_seeds, start=0)
     indices, sq_dists = tree.build_patches(seeds, size)
     num_fps = len(seeds)
     covered = np.zeros(n, dtype=bool)
@@ -171,7 +147,8 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                    progress: bool = False, cpu_workers: int | None = None) -> np.ndarray:
     """Run the network on every patch; returns filtered members in unit-sphere coordinates.
 
-    Each patch is translated so its seed is the origin, filtered, and translated back.
+    Each patch is translated so its seed is the origin, scaled to the model's
+    ``config.patch_radius`` (when it has one), filtered, and mapped back.
 
     On the CPU the fused network runs batches in ``cpu_workers`` threads with one torch
     thread each, instead of splitting every op over all cores: an EdgeConv forward is
@@ -179,7 +156,10 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
     the slowest core, which measured 2-5x slower than one thread on a shared 2-core
     machine. Whole batches per thread need no barriers (torch releases the GIL inside
     ops), and every patch is computed by the same serial kernels whatever the worker
-    count, so the output does not depend on it.
+    count, so the output does not depend on it. The workers are threads of this call
+    that set their own intra-op thread count (OpenMP's and MKL's counts are per thread),
+    so the caller's threads and every other thread of the process keep their setting:
+    safe to call from several threads at once (a server, a Dask worker).
 
     On CUDA the host keeps building and uploading the next batch while the GPU runs (kernel
     launches are asynchronous; results stay on the device until the end); the first
@@ -204,15 +184,26 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     fast = isinstance(network, FastIterativePFN)
     k = network.config.k
+    radius = network.config.patch_radius
     out = torch.empty((num_patches, size, 3), dtype=torch.float32, device=device)
     starts = range(0, num_patches, batch_size)
-    workers = int(cpu_workers or torch.get_num_threads())
-    threaded = fast and device.type == "cpu" and workers > 1 and len(starts) > 1
+    workers = max(1, int(cpu_workers or torch.get_num_threads()))
+    # On the CPU the network always runs in worker threads of this call (even just one), so
+    # that their thread setting never touches the caller's thread: the fused network in
+    # ``workers`` threads of one torch thread each, the plain module in one thread of
+    # ``workers`` torch threads.
+    threaded = device.type == "cpu"
+    pool_size, torch_threads = (min(workers, len(starts)), 1) if fast else (1, workers)
 
     def run_batch(start: int) -> int:
         stop = min(num_patches, start + batch_size)
         seeds_xyz = unit[plan.seeds[start:stop]]
-        patches = torch.from_numpy(unit[plan.indices[start:stop]] - seeds_xyz[:, None, :])
+        rel = unit[plan.indices[start:stop]] - seeds_xyz[:, None, :]
+        if radius is not None:
+            # The network sees every patch at the radius it was trained on.
+            scales = patch_scales(plan.sq_dists[start:stop], radius)
+            rel /= scales[:, None, None]
+        patches = torch.from_numpy(rel)
         with torch.inference_mode():
             if fast:
                 # The first graph comes from the Rust KD-tree on the host: on CUDA this
@@ -225,6 +216,8 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                 filtered = network(patches, first_index=first)
             else:
                 filtered = network(patches.to(device))
+            if radius is not None:
+                filtered = filtered * torch.from_numpy(scales).to(device)[:, None, None]
             seeds_t = torch.from_numpy(seeds_xyz).to(device, non_blocking=True)
             out[start:stop] = filtered + seeds_t[:, None, :]
         return stop - start
@@ -236,15 +229,11 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         bar = tqdm(total=num_patches, unit="patch", desc="denoise")
     try:
         if threaded:
-            previous = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
-                with ThreadPoolExecutor(max_workers=workers) as pool:
-                    for done in pool.map(run_batch, starts):
-                        if bar is not None:
-                            bar.update(done)
-            finally:
-                torch.set_num_threads(previous)
+            with ThreadPoolExecutor(max_workers=max(1, pool_size), initializer=torch.set_num_threads,
+                                    initargs=(torch_threads,)) as pool:
+                for done in pool.map(run_batch, starts):
+                    if bar is not None:
+                        bar.update(done)
         else:
             for start in starts:
                 done = run_batch(start)
@@ -310,20 +299,6 @@ def resolve_model(model: Any = None, fast: bool = True) -> torch.nn.Module:
                      f"got {type(model).__name__}")
 
 
-@contextlib.contextmanager
-def _torch_threads(num_threads: int):
-    """Temporarily use ``num_threads`` torch threads (-1 leaves torch's setting alone)."""
-    if num_threads is None or num_threads < 0:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(max(1, num_threads))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
     """Input -> (float64 copy, kind, dtype) where kind is "numpy" or "torch"."""
     if isinstance(points, torch.Tensor):
@@ -345,7 +320,8 @@ def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int
                   batch_size: int | None, num_threads: int, progress: bool) -> np.ndarray:
     """One external iteration on unit-sphere points: ``(N, 3)`` float32 -> ``(N, 3)``."""
     plan = plan_patches(unit, patch_size, seed_k, num_threads)
-    values = filter_patches(network, unit, plan, batch_size, device, progress)
+    values = filter_patches(network, unit, plan, batch_size, device, progress,
+                            cpu_workers=num_threads if num_threads > 0 else None)
     if stitching:
         weights = patch_weights_for(plan, weight_support, num_threads)
         return stitch_patches(plan, weights, values, unit.shape[0], num_threads)
@@ -384,9 +360,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         device: where the network runs; None = CUDA when available, else the CPU. Patching
             and stitching always run on the CPU (Rust core).
         batch_size: patches per network call (bounds memory); None = 8 on CPU, 32 on CUDA.
-        num_threads: threads for the Rust core and the network; -1 = all cores (torch's
-            own setting). On the CPU the network runs that many batches side by side, one
-            torch thread each (see :func:`filter_patches`); the result does not depend on it.
+        num_threads: threads for the Rust core and the network; -1 = all cores (the
+            calling thread's torch setting). On the CPU the network runs that many batches
+            side by side in threads of its own, one torch thread each (see
+            :func:`filter_patches`); no thread setting of the caller or of the process is
+            changed, and the result does not depend on it.
         progress: show a tqdm bar over patches.
         nan_policy: "raise" (ValueError for non-finite rows) or "keep" (pass them through
             untouched and filter only the finite rows).
@@ -439,14 +417,13 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         network = copy.deepcopy(network)
     network = network.to(device)
 
-    with _torch_threads(num_threads):
-        for _ in range(int(niters)):
-            unit, norm = normalize(work)
-            filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
-                                     stitching=stitching, weight_support=float(weight_support),
-                                     device=device, batch_size=batch_size,
-                                     num_threads=num_threads, progress=progress)
-            work = norm.restore(filtered)
+    for _ in range(int(niters)):
+        unit, norm = normalize(work)
+        filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
+                                 stitching=stitching, weight_support=float(weight_support),
+                                 device=device, batch_size=batch_size,
+                                 num_threads=num_threads, progress=progress)
+        work = norm.restore(filtered)
 
     result = pts64.copy()
     result[finite] = work

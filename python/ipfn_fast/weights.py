@@ -21,6 +21,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+from ipfn_fast.io.atomic import atomic_path, atomic_write
 from ipfn_fast.nn.model import IterativePFN, ModelConfig
 
 __all__ = [
@@ -101,8 +102,13 @@ def save_model(model: IterativePFN, path: str | os.PathLike,
         config_text = json.dumps(meta, indent=2, sort_keys=True)
     except TypeError as err:
         raise ValueError(f"training must be JSON-serialisable: {err}") from None
-    save_file(state, str(weights_path), metadata={"format": WEIGHTS_FORMAT})
-    config_path.write_text(config_text + "\n")
+    # Both files are written completely to temporaries before either is renamed into place:
+    # an error or interrupt while writing leaves the previous files (or none), never a
+    # half-written one. force=True: trainers overwrite snapshots and final weights on purpose.
+    with (atomic_path(weights_path, force=True) as tmp_weights,
+          atomic_write(config_path, force=True, binary=False) as fh):
+        save_file(state, str(tmp_weights), metadata={"format": WEIGHTS_FORMAT})
+        fh.write(config_text + "\n")
     return weights_path, config_path
 
 

@@ -27,8 +27,10 @@ def knn_graph(features: Tensor, k: int) -> Tensor:
     _batch, num_points, _ = features.shape
     if not 0 < k < num_points:
         raise ValueError(f"k must be in [1, {num_points - 1}] for patches of {num_points} points, got {k}")
-    with torch.no_grad():
-        feats = features.detach()
+    # Distances decide neighbours: float32 even under bf16 autocast (a bf16 score has 8
+    # mantissa bits, far too coarse to rank 1000 near-equal distances).
+    with torch.no_grad(), torch.autocast(features.device.type, enabled=False):
+        feats = features.detach().float()
         sq_norm = (feats * feats).sum(-1)
         # |a_i - b_j|^2 = |a_i|^2 + (|b_j|^2 - 2 a_i.b_j): the first term is constant along a
         # row, so ranking by the second needs one fused baddbmm and no (N, N, F) tensor.

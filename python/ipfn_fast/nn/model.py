@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from ipfn_fast.geometry import PATCH_RADIUS
 from ipfn_fast.nn.layers import DynamicEdgeConv
 
 __all__ = ["PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
@@ -29,6 +30,12 @@ class ModelConfig:
         embed_dim: output size of the last EdgeConv layer (the decoder's input).
         decoder_widths: hidden sizes of the decoder MLP (the first Linear has no bias).
         preset: name of the preset this configuration came from, or "custom".
+        patch_radius: how patches are scaled before the network sees them. A number: each
+            patch (centred on its seed) is scaled so that its farthest member lies at this
+            distance (:func:`ipfn_fast.geometry.patch_scales`), so the network's input and
+            output do not depend on the cloud's extent, units or tiling; the presets use
+            :data:`ipfn_fast.geometry.PATCH_RADIUS`. None: patches stay in the cloud's
+            unit-sphere units (the paper's normalisation; weights of version 0.1).
     """
 
     num_modules: int = 4
@@ -37,6 +44,7 @@ class ModelConfig:
     embed_dim: int = 512
     decoder_widths: tuple[int, ...] = (256, 128)
     preset: str = "custom"
+    patch_radius: float | None = None
 
     def __post_init__(self) -> None:
         if self.num_modules < 1:
@@ -47,6 +55,9 @@ class ModelConfig:
             raise ValueError(f"encoder_widths must be non-empty positive sizes, got {self.encoder_widths}")
         if self.embed_dim < 1 or any(w < 1 for w in self.decoder_widths):
             raise ValueError("embed_dim and decoder_widths must be positive")
+        if self.patch_radius is not None and not (
+                isinstance(self.patch_radius, (int, float)) and self.patch_radius > 0):
+            raise ValueError(f"patch_radius must be None or a positive number, got {self.patch_radius!r}")
         # JSON round trips give lists: keep the dataclass hashable and comparable.
         object.__setattr__(self, "encoder_widths", tuple(int(w) for w in self.encoder_widths))
         object.__setattr__(self, "decoder_widths", tuple(int(w) for w in self.decoder_widths))
@@ -56,26 +67,31 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> ModelConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
-        return cls(**data)
+        return dataclass_from_dict(cls, data, "model config")
+
+
+def dataclass_from_dict(cls, data: dict, what: str):
+    """``cls(**data)`` for a config dataclass, refusing unknown keys (a file written by a
+    newer version, or a typo) with an error that names them."""
+    unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {what} keys: {sorted(unknown)}")
+    return cls(**data)
 
 
 PRESETS: dict[str, ModelConfig] = {
     # The paper's network: about 3.2 M parameters.
-    "paper": ModelConfig(preset="paper"),
+    "paper": ModelConfig(preset="paper", patch_radius=PATCH_RADIUS),
     # DPFN ablation: one module, 6 EdgeConv layers, about the paper's parameter count.
     # Widths double per layer; embed_dim 592 brings it to 3,183,059 (-0.4 % of "paper").
     "dpfn": ModelConfig(
         num_modules=1, encoder_widths=(32, 64, 128, 256, 512), embed_dim=592,
-        decoder_widths=(256, 128), preset="dpfn",
+        decoder_widths=(256, 128), preset="dpfn", patch_radius=PATCH_RADIUS,
     ),
     # Fast CPU preset: same structure, k = 16 and narrower layers (about 30x fewer FLOPs).
     "lite": ModelConfig(
         num_modules=4, k=16, encoder_widths=(16, 32, 64), embed_dim=128,
-        decoder_widths=(64, 32), preset="lite",
+        decoder_widths=(64, 32), preset="lite", patch_radius=PATCH_RADIUS,
     ),
 }
 

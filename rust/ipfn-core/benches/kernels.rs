@@ -6,7 +6,7 @@ use std::hint::black_box;
 use std::num::NonZero;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use ipfn_core::fps::{farthest_point_sampling, fps_brute};
+use ipfn_core::fps::{farthest_point_sampling, fps_on_tree};
 use ipfn_core::kdtree::{KdTree, Scratch};
 use ipfn_core::knn::{batched_knn, build_patches, nearest};
 use ipfn_core::stitch::stitch;
@@ -94,11 +94,11 @@ fn bench(c: &mut Criterion) {
     g.bench_function("kiddo tree build", |b| {
         b.iter(|| black_box(ImmutableKdTree::<f32, u32, 3, 32>::new_from_slice(&pts)))
     });
-    g.bench_function("fps 300 (tree)", |b| {
+    g.bench_function("fps 300 (build + sample)", |b| {
         b.iter(|| black_box(farthest_point_sampling(&pts, 300, 0, 1).unwrap()))
     });
-    g.bench_function("fps 300 (brute)", |b| {
-        b.iter(|| black_box(fps_brute(&pts, 300, 0)))
+    g.bench_function("fps 300 (prebuilt tree)", |b| {
+        b.iter(|| black_box(fps_on_tree(&tree, 300, 0).unwrap()))
     });
     let (idx, d) = build_patches(&tree, &pts, &seeds, 1000, 1).unwrap();
     g.bench_function("patch weights", |b| {

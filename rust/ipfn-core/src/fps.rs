@@ -62,7 +62,8 @@ impl FpsState<'_> {
 /// Identical to the O(nN) loop `d = min(d, |p - p_last|^2); next = argmax(d)` (lowest
 /// index on ties). When `n` exceeds the number of distinct points, indices repeat, as in
 /// that loop. The tree build runs on `num_threads`; the sampling loop is serial (each step
-/// touches only the few nodes near the new sample).
+/// touches only the few nodes near the new sample). A caller that already holds a
+/// [`KdTree`] over `points` should call [`fps_on_tree`] instead of building a second one.
 pub fn farthest_point_sampling(
     points: &[[f32; 3]],
     n: usize,
@@ -70,14 +71,35 @@ pub fn farthest_point_sampling(
     num_threads: i64,
 ) -> Result<Vec<i64>> {
     check_points("points", points)?;
-    check_count("n", n, points.len(), "points")?;
-    check_indices("start", &[start as i64], points.len())?;
+    check_args(points.len(), n, start)?;
     let tree = with_threads(num_threads, || KdTree::new(points));
-    Ok(fps_on_tree(&tree, points, n, start))
+    Ok(sample(&tree, n, start))
 }
 
-/// FPS on a prebuilt tree over `points` (arguments already checked).
-pub fn fps_on_tree(tree: &KdTree, points: &[[f32; 3]], n: usize, start: usize) -> Vec<i64> {
+/// [`farthest_point_sampling`] on a prebuilt tree: `(n)` indices into the tree's points.
+///
+/// The result does not depend on the tree's leaf size: it is the same exact sequence, ties
+/// to the lowest index. The coordinates are read from the tree's own copy of the points, so
+/// no second copy or structure is built; the only extra memory is O(N) scratch (the
+/// distances and the item position of every point).
+pub fn fps_on_tree(tree: &KdTree, n: usize, start: usize) -> Result<Vec<i64>> {
+    check_args(tree.len(), n, start)?;
+    Ok(sample(tree, n, start))
+}
+
+fn check_args(len: usize, n: usize, start: usize) -> Result<()> {
+    check_count("n", n, len, "points")?;
+    check_indices("start", &[start as i64], len)
+}
+
+/// The sampling loop (arguments checked).
+fn sample(tree: &KdTree, n: usize, start: usize) -> Vec<i64> {
+    // Position of every original index in the tree's item order, so that a sample's
+    // coordinates come from the tree (the items are exact copies of the points).
+    let mut pos = vec![0u32; tree.len()];
+    for (k, it) in tree.items.iter().enumerate() {
+        pos[it.idx as usize] = k as u32;
+    }
     let mut state = FpsState {
         tree,
         dist: vec![f32::INFINITY; tree.items.len()],
@@ -87,32 +109,9 @@ pub fn fps_on_tree(tree: &KdTree, points: &[[f32; 3]], n: usize, start: usize) -
     let mut current = start;
     out.push(current as i64);
     for _ in 1..n {
-        state.update(0, &points[current]);
+        let s = tree.items[pos[current] as usize].p;
+        state.update(0, &s);
         current = state.best[0].1 as usize;
-        out.push(current as i64);
-    }
-    out
-}
-
-/// The O(nN) brute-force loop, the oracle of the tests and the benchmark's reference point.
-pub fn fps_brute(points: &[[f32; 3]], n: usize, start: usize) -> Vec<i64> {
-    let mut dist = vec![f32::INFINITY; points.len()];
-    let mut out = Vec::with_capacity(n);
-    let mut current = start;
-    out.push(current as i64);
-    for _ in 1..n {
-        let s = points[current];
-        let mut best = (f32::NEG_INFINITY, u32::MAX);
-        for (i, (d, p)) in dist.iter_mut().zip(points).enumerate() {
-            let ds = sq_dist(p, &s);
-            if ds < *d {
-                *d = ds;
-            }
-            if *d > best.0 {
-                best = (*d, i as u32);
-            }
-        }
-        current = best.1 as usize;
         out.push(current as i64);
     }
     out

@@ -4,7 +4,7 @@
 //! All outputs are row-major, sorted nearest first by `(squared distance, index)`.
 use rayon::prelude::*;
 
-use crate::kdtree::{sq_dist, KdTree, Scratch};
+use crate::kdtree::{KdTree, Scratch};
 use crate::pool::with_threads;
 use crate::validate::{check_count, check_indices, check_points, invalid};
 use crate::Result;
@@ -218,18 +218,6 @@ fn knn_patch_brute(
             *o = j as i64;
         }
     }
-}
-
-/// Brute-force kNN, the oracle of the Rust tests: `(indices, squared distances)`.
-pub fn knn_brute(points: &[[f32; 3]], q: &[f32; 3], k: usize) -> (Vec<u32>, Vec<f32>) {
-    let mut all: Vec<(f32, u32)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (sq_dist(q, p), i as u32))
-        .collect();
-    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    all.truncate(k);
-    all.into_iter().map(|(d, i)| (i, d)).unzip()
 }
 
 /// The `k` smallest entries of every row of `B` square-or-rectangular distance matrices

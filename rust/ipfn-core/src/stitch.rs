@@ -69,7 +69,7 @@ fn prefetch<T>(ptr: *const T) {
 }
 
 /// A raw pointer the scatter pass writes through from several threads, each thread into
-/// its own disjoint ranges (see the offsets in [`stitch_blocked`]).
+/// its own disjoint ranges (see the offsets in [`blocked`]).
 #[derive(Clone, Copy)]
 struct Scatter<T>(*mut T);
 // SAFETY: only used for writes to disjoint, in-bounds indices (checked by construction).
@@ -94,7 +94,7 @@ pub fn stitch(
     } else {
         BLOCK_BITS
     };
-    stitch_blocked(
+    stitch_with(
         patch_indices,
         weights,
         patch_values,
@@ -102,14 +102,16 @@ pub fn stitch(
         n_points,
         num_threads,
         bits,
+        MIN_PART,
     )
 }
 
 /// [`stitch`] with `2^block_bits` points per block (`1..=16`), or the direct path with
-/// `block_bits = 0`; exposed for tests, which use tiny blocks to exercise the multi-block
-/// path on small inputs.
-#[doc(hidden)]
-pub fn stitch_blocked(
+/// `block_bits = 0` and at least `min_part` (>= 1) memberships per part. Only [`stitch`]
+/// and the unit tests below call it; the tests use tiny blocks and parts to exercise the
+/// multi-block partition and the merge of the parts on small inputs.
+#[allow(clippy::too_many_arguments)]
+fn stitch_with(
     patch_indices: &[i64],
     weights: &[f32],
     patch_values: &[f32],
@@ -117,56 +119,31 @@ pub fn stitch_blocked(
     n_points: usize,
     num_threads: i64,
     block_bits: u32,
-) -> Result<(Vec<f32>, Vec<i64>)> {
-    check_args(patch_indices, weights, patch_values, shape, n_points)?;
-    let (r, p, c) = shape;
-    if block_bits > 16 {
-        return invalid(format!("block_bits must be in 0..=16, got {block_bits}"));
-    }
-    with_threads(num_threads, || {
-        if block_bits == 0 {
-            return direct(
-                patch_indices,
-                weights,
-                patch_values,
-                (r, p, c),
-                n_points,
-                MIN_PART,
-            );
-        }
-        blocked(
-            patch_indices,
-            weights,
-            patch_values,
-            (r, p, c),
-            n_points,
-            block_bits,
-        )
-    })
-}
-
-/// The direct path with at least `min_part` (>= 1) memberships per part, one part per thread
-/// at most; exposed for tests, which use tiny parts to exercise the merge of the parts.
-#[doc(hidden)]
-pub fn stitch_direct_parts(
-    patch_indices: &[i64],
-    weights: &[f32],
-    patch_values: &[f32],
-    shape: (usize, usize, usize),
-    n_points: usize,
-    num_threads: i64,
     min_part: usize,
 ) -> Result<(Vec<f32>, Vec<i64>)> {
     check_args(patch_indices, weights, patch_values, shape, n_points)?;
+    // Locations within a block are stored as u16.
+    debug_assert!(block_bits <= 16 && min_part >= 1);
     with_threads(num_threads, || {
-        direct(
-            patch_indices,
-            weights,
-            patch_values,
-            shape,
-            n_points,
-            min_part.max(1),
-        )
+        if block_bits == 0 {
+            direct(
+                patch_indices,
+                weights,
+                patch_values,
+                shape,
+                n_points,
+                min_part,
+            )
+        } else {
+            blocked(
+                patch_indices,
+                weights,
+                patch_values,
+                shape,
+                n_points,
+                block_bits,
+            )
+        }
     })
 }
 
@@ -466,6 +443,108 @@ fn gather(best: &[u64], own: &mut [i64], vrows: &mut [f32], vals: &[f32], c: usi
                 let f = flat as usize * c;
                 row.copy_from_slice(&vals[f..f + c]);
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The internal paths (tiny blocks, tiny direct parts) against the dense argmax; the
+    //! public `stitch` is also tested from tests/brute_force.rs and from Python.
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The dense scan: per point, the first membership of highest weight (lowest patch,
+    /// then column, on ties), or -1 with a zero row.
+    fn dense(
+        idx: &[i64],
+        w: &[f32],
+        vals: &[f32],
+        (_, p, c): (usize, usize, usize),
+        n: usize,
+    ) -> (Vec<f32>, Vec<i64>) {
+        let mut best: Vec<Option<(f32, usize)>> = vec![None; n];
+        for flat in 0..idx.len() {
+            let b = &mut best[idx[flat] as usize];
+            if b.is_none_or(|(bw, _)| w[flat] > bw) {
+                *b = Some((w[flat], flat));
+            }
+        }
+        let mut values = vec![0f32; n * c];
+        let mut owner = vec![-1i64; n];
+        for (i, b) in best.iter().enumerate() {
+            if let Some((_, flat)) = *b {
+                owner[i] = (flat / p) as i64;
+                values[i * c..(i + 1) * c].copy_from_slice(&vals[flat * c..(flat + 1) * c]);
+            }
+        }
+        (values, owner)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn every_path_matches_dense(n in 1usize..50, r in 1usize..8, p in 1usize..10, seed in any::<u64>()) {
+            let p = p.min(n);
+            let shape = (r, p, 2);
+            let mut s = seed;
+            let mut next = || { s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); (s >> 33) as usize };
+            let idx: Vec<i64> = (0..r * p).map(|_| (next() % n) as i64).collect();
+            let w: Vec<f32> = (0..r * p).map(|_| (next() % 4) as f32 * 0.25).collect();
+            let vals: Vec<f32> = (0..r * p * 2).map(|_| next() as f32).collect();
+            let expect = dense(&idx, &w, &vals, shape, n);
+            for threads in [1, 2] {
+                prop_assert_eq!(&stitch(&idx, &w, &vals, shape, n, threads).unwrap(), &expect);
+            }
+            // Tiny blocks: the multi-block partition path on small inputs, every thread count.
+            for (bits, threads) in [(1, 1), (2, 2), (3, 3), (5, 2)] {
+                let got = stitch_with(&idx, &w, &vals, shape, n, threads, bits, MIN_PART).unwrap();
+                prop_assert_eq!(&got, &expect);
+            }
+            // The direct path with per-thread parts merged by max.
+            for (min_part, threads) in [(1, 2), (1, 3), (2, 2)] {
+                let got = stitch_with(&idx, &w, &vals, shape, n, threads, 0, min_part).unwrap();
+                prop_assert_eq!(&got, &expect);
+            }
+        }
+    }
+
+    #[test]
+    fn blocked_path_validates_like_direct() {
+        let one = (1, 1, 1);
+        for (bits, min_part) in [(0, 1), (1, MIN_PART)] {
+            let run = |idx: &[i64], w: &[f32], v: &[f32], shape| {
+                stitch_with(idx, w, v, shape, 2, 2, bits, min_part)
+            };
+            assert!(run(&[5], &[1.0], &[1.0], one).is_err());
+            assert!(run(&[-1], &[1.0], &[1.0], one).is_err());
+            assert!(run(&[0], &[f32::NAN], &[1.0], one).is_err());
+            assert!(run(&[0, 1], &[1.0, 1.0], &[1.0, f32::NAN], (1, 2, 1)).is_err());
+        }
+    }
+
+    /// Several partition chunks (more than 2^16 memberships) and blocks, against the scan.
+    #[test]
+    fn many_chunks_match_dense() {
+        let (n, r, p, c) = (5000usize, 300usize, 500usize, 3usize);
+        let mut s = 7u64;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) as usize
+        };
+        // Leave the top points uncovered so that owner -1 appears too.
+        let idx: Vec<i64> = (0..r * p).map(|_| (next() % (n - 100)) as i64).collect();
+        let w: Vec<f32> = (0..r * p)
+            .map(|_| (next() % 8) as f32 * 0.125 - 0.5)
+            .collect();
+        let vals: Vec<f32> = (0..r * p * c).map(|_| next() as f32).collect();
+        let expect = dense(&idx, &w, &vals, (r, p, c), n);
+        for (bits, threads) in [(16, 1), (16, 2), (4, 1), (4, 3), (9, 2), (0, 2)] {
+            let got = stitch_with(&idx, &w, &vals, (r, p, c), n, threads, bits, MIN_PART).unwrap();
+            assert_eq!(got, expect, "bits {bits} threads {threads}");
         }
     }
 }

@@ -1,11 +1,49 @@
 //! Kernels against brute force (distances compared, not tie-prone indices, except where
 //! the `(distance, index)` order makes indices unambiguous).
-use ipfn_core::fps::{farthest_point_sampling, fps_brute};
+use ipfn_core::fps::{farthest_point_sampling, fps_on_tree};
 use ipfn_core::kdtree::{sq_dist, KdTree};
-use ipfn_core::knn::{batched_knn, build_patches, knn, knn_brute, nearest};
-use ipfn_core::stitch::{stitch, stitch_blocked, stitch_direct_parts};
+use ipfn_core::knn::{batched_knn, build_patches, knn, nearest};
+use ipfn_core::stitch::stitch;
 use ipfn_core::weights::patch_weights;
 use proptest::prelude::*;
+
+/// Brute-force kNN, the oracle: `(indices, squared distances)` by a full sort on
+/// `(squared distance, index)`.
+fn knn_brute(points: &[[f32; 3]], q: &[f32; 3], k: usize) -> (Vec<u32>, Vec<f32>) {
+    let mut all: Vec<(f32, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (sq_dist(q, p), i as u32))
+        .collect();
+    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    all.truncate(k);
+    all.into_iter().map(|(d, i)| (i, d)).unzip()
+}
+
+/// The O(nN) FPS loop, the oracle: `d = min(d, |p - p_last|^2); next = argmax(d)`, lowest
+/// index on ties (strict `>` in index order).
+fn fps_brute(points: &[[f32; 3]], n: usize, start: usize) -> Vec<i64> {
+    let mut dist = vec![f32::INFINITY; points.len()];
+    let mut out = Vec::with_capacity(n);
+    let mut current = start;
+    out.push(current as i64);
+    for _ in 1..n {
+        let s = points[current];
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (i, (d, p)) in dist.iter_mut().zip(points).enumerate() {
+            let ds = sq_dist(p, &s);
+            if ds < *d {
+                *d = ds;
+            }
+            if *d > best.0 {
+                best = (*d, i);
+            }
+        }
+        current = best.1;
+        out.push(current as i64);
+    }
+    out
+}
 
 fn cloud(max_n: usize) -> impl Strategy<Value = Vec<[f32; 3]>> {
     // Coarse grid values make duplicates and distance ties common.
@@ -54,7 +92,13 @@ proptest! {
     fn fps_matches_brute(pts in cloud(400), n in 1usize..60, start in 0usize..400, threads in 0i64..3) {
         let n = n.min(pts.len());
         let start = start % pts.len();
-        prop_assert_eq!(farthest_point_sampling(&pts, n, start, threads).unwrap(), fps_brute(&pts, n, start));
+        let expect = fps_brute(&pts, n, start);
+        prop_assert_eq!(&farthest_point_sampling(&pts, n, start, threads).unwrap(), &expect);
+        // A prebuilt tree of any leaf size gives the same sequence.
+        for leaf in [1, 5, 24] {
+            let tree = KdTree::with_leaf_size(&pts, leaf);
+            prop_assert_eq!(&fps_on_tree(&tree, n, start).unwrap(), &expect);
+        }
     }
 
     #[test]
@@ -107,49 +151,6 @@ proptest! {
         }
     }
 
-    #[test]
-    fn stitch_matches_dense(n in 1usize..50, r in 1usize..8, p in 1usize..10, seed in any::<u64>()) {
-        let p = p.min(n);
-        let mut s = seed;
-        let mut next = || { s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); (s >> 33) as usize };
-        let idx: Vec<i64> = (0..r * p).map(|_| (next() % n) as i64).collect();
-        let w: Vec<f32> = (0..r * p).map(|_| (next() % 4) as f32 * 0.25).collect();
-        let vals: Vec<f32> = (0..r * p * 2).map(|_| next() as f32).collect();
-        let (out, owner) = stitch(&idx, &w, &vals, (r, p, 2), n, 2).unwrap();
-        let (out1, owner1) = stitch(&idx, &w, &vals, (r, p, 2), n, 1).unwrap();
-        prop_assert_eq!(&out, &out1);
-        prop_assert_eq!(&owner, &owner1);
-        // Tiny blocks: the multi-block partition path on small inputs, every thread count.
-        for (bits, threads) in [(1, 1), (2, 2), (3, 3), (5, 2)] {
-            let (outb, ownerb) = stitch_blocked(&idx, &w, &vals, (r, p, 2), n, threads, bits).unwrap();
-            prop_assert_eq!(&outb, &out);
-            prop_assert_eq!(&ownerb, &owner);
-        }
-        // The direct path (bits 0) and its per-thread parts merged by max.
-        let (outd, ownerd) = stitch_blocked(&idx, &w, &vals, (r, p, 2), n, 2, 0).unwrap();
-        prop_assert_eq!(&outd, &out);
-        prop_assert_eq!(&ownerd, &owner);
-        for (min_part, threads) in [(1, 2), (1, 3), (2, 2)] {
-            let (outp, ownerp) = stitch_direct_parts(&idx, &w, &vals, (r, p, 2), n, threads, min_part).unwrap();
-            prop_assert_eq!(&outp, &out);
-            prop_assert_eq!(&ownerp, &owner);
-        }
-        for i in 0..n {
-            let mut best: Option<(f32, usize)> = None;
-            for flat in 0..r * p {
-                if idx[flat] as usize == i && best.is_none_or(|(bw, _)| w[flat] > bw) {
-                    best = Some((w[flat], flat));
-                }
-            }
-            match best {
-                None => { prop_assert_eq!(owner[i], -1); prop_assert_eq!(&out[2 * i..2 * i + 2], &[0.0, 0.0]); }
-                Some((_, flat)) => {
-                    prop_assert_eq!(owner[i], (flat / p) as i64);
-                    prop_assert_eq!(&out[2 * i..2 * i + 2], &vals[2 * flat..2 * flat + 2]);
-                }
-            }
-        }
-    }
 }
 
 #[test]
@@ -178,11 +179,10 @@ fn bad_arguments_are_errors() {
     assert!(stitch(&[-1], &[1.0], &[1.0], (1, 1, 1), 2, 1).is_err());
     assert!(stitch(&[0], &[1.0], &[f32::INFINITY], (1, 1, 1), 2, 1).is_err());
     assert!(stitch(&[0, 1], &[1.0, 1.0], &[1.0, f32::NAN], (1, 2, 1), 2, 2).is_err());
-    // The blocked path (tiny blocks) validates the same way.
-    assert!(stitch_blocked(&[5], &[1.0], &[1.0], (1, 1, 1), 2, 1, 1).is_err());
-    assert!(stitch_blocked(&[0], &[f32::NAN], &[1.0], (1, 1, 1), 2, 1, 1).is_err());
-    assert!(stitch_blocked(&[0, 1], &[1.0, 1.0], &[1.0, f32::NAN], (1, 2, 1), 2, 2, 1).is_err());
-    assert!(stitch_blocked(&[0], &[1.0], &[1.0], (1, 1, 1), 2, 1, 17).is_err());
+    let tree1 = KdTree::new(&pts[..1]);
+    assert!(fps_on_tree(&tree1, 2, 0).is_err());
+    assert!(fps_on_tree(&tree1, 1, 1).is_err());
+    assert!(fps_on_tree(&tree1, 0, 0).is_err());
     assert!(patch_weights(&[-1.0], 1, 0.3, 1).is_err());
     assert!(batched_knn(&[0.0; 6], (1, 2, 3), 2, true, 1).is_err());
 }
@@ -208,44 +208,5 @@ fn large_k_patch_query() {
     for m in 0..5 {
         let (_, bd) = knn_brute(&pts, &pts[m], 1000);
         assert_eq!(&d[m * 1000..(m + 1) * 1000], &bd[..]);
-    }
-}
-
-/// Several partition chunks (more than 2^16 memberships) and blocks, against a serial scan.
-#[test]
-fn stitch_many_chunks_matches_scan() {
-    let (n, r, p, c) = (5000usize, 300usize, 500usize, 3usize);
-    let mut s = 7u64;
-    let mut next = || {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (s >> 33) as usize
-    };
-    // Leave the top points uncovered so that owner -1 appears too.
-    let idx: Vec<i64> = (0..r * p).map(|_| (next() % (n - 100)) as i64).collect();
-    let w: Vec<f32> = (0..r * p)
-        .map(|_| (next() % 8) as f32 * 0.125 - 0.5)
-        .collect();
-    let vals: Vec<f32> = (0..r * p * c).map(|_| next() as f32).collect();
-    let mut best: Vec<Option<(f32, usize)>> = vec![None; n];
-    for flat in 0..r * p {
-        let b = &mut best[idx[flat] as usize];
-        if b.is_none_or(|(bw, _)| w[flat] > bw) {
-            *b = Some((w[flat], flat));
-        }
-    }
-    let mut expect_v = vec![0f32; n * c];
-    let mut expect_o = vec![-1i64; n];
-    for (i, b) in best.iter().enumerate() {
-        if let Some((_, flat)) = *b {
-            expect_o[i] = (flat / p) as i64;
-            expect_v[i * c..(i + 1) * c].copy_from_slice(&vals[flat * c..(flat + 1) * c]);
-        }
-    }
-    for (bits, threads) in [(16, 1), (16, 2), (4, 1), (4, 3), (9, 2)] {
-        let (v, o) = stitch_blocked(&idx, &w, &vals, (r, p, c), n, threads, bits).unwrap();
-        assert_eq!(o, expect_o, "bits {bits} threads {threads}");
-        assert_eq!(v, expect_v, "bits {bits} threads {threads}");
     }
 }

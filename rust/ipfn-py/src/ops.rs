@@ -95,6 +95,22 @@ impl PyKdTree {
         ))
     }
 
+    /// farthest_point_sampling(n, start=0) -> (n,) int64: exact FPS of the tree's points,
+    /// the same sequence as the free `farthest_point_sampling`, without building a second
+    /// tree. Serial (each step touches a few nodes), so there is no `num_threads`.
+    #[pyo3(signature = (n, start=0))]
+    fn farthest_point_sampling<'py>(
+        &self,
+        py: Python<'py>,
+        n: usize,
+        start: usize,
+    ) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let out = py
+            .detach(|| fps::fps_on_tree(&self.tree, n, start))
+            .map_err(to_py)?;
+        Ok(out.into_pyarray(py))
+    }
+
     /// Number of points in the tree.
     fn __len__(&self) -> usize {
         self.tree.len()
@@ -115,24 +131,6 @@ fn farthest_point_sampling<'py>(
     let out = py
         .detach(|| fps::farthest_point_sampling(pts, n, start, num_threads))
         .map_err(to_py)?;
-    Ok(out.into_pyarray(py))
-}
-
-/// farthest_point_sampling_brute(points (N, 3) float32, n, start=0) -> (n,) int64: the
-/// serial O(nN) loop, for benchmarks.
-#[pyfunction]
-#[pyo3(signature = (points, n, start=0))]
-fn farthest_point_sampling_brute<'py>(
-    py: Python<'py>,
-    points: PyReadonlyArray2<'_, f32>,
-    n: usize,
-    start: usize,
-) -> PyResult<Bound<'py, PyArray1<i64>>> {
-    let pts = points3("points", &points)?;
-    ipfn_core::validate::check_points("points", pts).map_err(to_py)?;
-    ipfn_core::validate::check_count("n", n, pts.len(), "points").map_err(to_py)?;
-    ipfn_core::validate::check_indices("start", &[start as i64], pts.len()).map_err(to_py)?;
-    let out = py.detach(|| fps::fps_brute(pts, n, start));
     Ok(out.into_pyarray(py))
 }
 
@@ -230,7 +228,6 @@ fn select_k_smallest<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyKdTree>()?;
     m.add_function(wrap_pyfunction!(farthest_point_sampling, m)?)?;
-    m.add_function(wrap_pyfunction!(farthest_point_sampling_brute, m)?)?;
     m.add_function(wrap_pyfunction!(patch_weights, m)?)?;
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
     m.add_function(wrap_pyfunction!(batched_knn, m)?)?;

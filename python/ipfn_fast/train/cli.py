@@ -1,0 +1,130 @@
+"""``ipfn-fast train`` (also ``python -m ipfn_fast.train``): train or resume a run."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["build_parser", "main", "run_from_args"]
+
+
+def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=prog, description="Train IterativePFN with the loss with adaptive ground truth; "
+        "rerun the same command to resume exactly from the run folder.")
+    parser.add_argument("--meshes", nargs="+", required=True,
+                        help="mesh files, clean point-cloud files, or folders of them")
+    parser.add_argument("--val", nargs="*", default=[], help="held-out validation meshes")
+    parser.add_argument("--exclude", default="", help="comma-separated file names to leave out")
+    parser.add_argument("--out", required=True,
+                        help="run folder (checkpoint.safetensors, log.csv); resumes if present")
+    parser.add_argument("--preset", default="lite", help="model preset: lite, paper, dpfn")
+    parser.add_argument("--num-modules", type=int, default=None, help="override the number of ItMs")
+    parser.add_argument("--k", type=int, default=None, help="override the graphs' k")
+    parser.add_argument("--resolutions", default="10000,30000,50000")
+    parser.add_argument("--samplings", default="poisson,uniform,uneven,scanline",
+                        help="surface sampling patterns of the training clouds")
+    parser.add_argument("--patch-size", type=int, default=1000)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
+                        help="bfloat16 autocast of the network (auto: where the CPU/GPU has it)")
+    parser.add_argument("--init-from", default=None,
+                        help="new run only: start from these weights (a model .safetensors)")
+    parser.add_argument("--snapshot-every", type=int, default=0,
+                        help="write model-only snapshots every this many steps (0 = none)")
+    parser.add_argument("--set-lr", type=float, default=None,
+                        help="on resume, set the learning rate to this (manual schedule step)")
+    parser.add_argument("--patience", type=int, default=10,
+                        help="ReduceLROnPlateau patience, in validations")
+    parser.add_argument("--loss", choices=["adaptive", "fixed"], default="adaptive")
+    parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
+    parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
+    parser.add_argument("--val-every", type=int, default=200)
+    parser.add_argument("--val-points", type=int, default=10000,
+                        help="points of each validation cloud (use a training resolution)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    parser.add_argument("--device", default=None, help="cpu (default) or cuda")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--export", default=None, help="write final weights here (.safetensors)")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Build the banks and the trainer from parsed arguments, train, export.
+
+    Raises:
+        ValueError: a bad argument or source file (the message names it).
+    """
+    # Fail on a missing source before importing torch (seconds on a cold start).
+    for item in [*args.meshes, *(args.val or [])]:
+        if not Path(item).exists():
+            raise ValueError(f"{item}: training source does not exist")
+    import torch
+
+    from ipfn_fast.nn import config_from_preset
+    from ipfn_fast.train.config import TrainConfig
+    from ipfn_fast.train.data import CloudBank, list_sources
+    from ipfn_fast.train.trainer import Trainer
+
+    if args.threads:
+        torch.set_num_threads(args.threads)  # a training process owns its threads
+    exclude = {name for name in args.exclude.split(",") if name}
+    sources = [s for s in list_sources(args.meshes) if s.name not in exclude]
+    val_sources = list_sources(args.val) if args.val else []
+    val_names = {p.name for p in val_sources}
+    sources = [s for s in sources if s.name not in val_names]
+    overrides = {}
+    if args.num_modules is not None:
+        overrides["num_modules"] = args.num_modules
+    if args.k is not None:
+        overrides["k"] = args.k
+    model_config = config_from_preset(args.preset, **overrides)
+    samplings = tuple(s for s in args.samplings.split(",") if s)
+    weights = TrainConfig().sampling_weights
+    train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
+                               plateau_patience=args.patience, precision=args.precision,
+                               loss=args.loss, val_every=args.val_every,
+                               val_points=args.val_points, seed=args.seed,
+                               snapshot_every=args.snapshot_every,
+                               sampling_weights={s: weights.get(s, 1.0) for s in samplings})
+    resolutions = tuple(int(r) for r in args.resolutions.split(","))
+    cache = Path(args.out) / "cache"
+    bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed, samplings=samplings)
+    val_banks = {}
+    for sampling in sorted({s for s, _ in train_config.val_settings}):
+        if val_sources:
+            val_banks[sampling] = CloudBank(val_sources, (train_config.val_points,),
+                                            cache_dir=cache, seed=args.seed + 1,
+                                            samplings=(sampling,))
+    trainer = Trainer(model_config, train_config, bank, args.out, val_banks=val_banks,
+                      device=args.device)
+    resumed = trainer.load()
+    if args.init_from and not resumed:
+        trainer.init_weights_from(args.init_from)
+    if args.set_lr is not None:
+        trainer.set_lr(args.set_lr)
+    n_clouds = len(bank.all_clouds())
+    print(f"{'resumed at step ' + str(trainer.step) if resumed else 'new run'}: "
+          f"{n_clouds} training clouds from {len(sources)} sources, "
+          f"{trainer.model.num_parameters():,} parameters ({model_config.preset}), "
+          f"lr {trainer.optimizer.param_groups[0]['lr']:g}, "
+          f"autocast {str(trainer.autocast_dtype).replace('torch.', '')}"
+          + (f", initialised from {trainer.init_from}" if trainer.init_from else ""),
+          file=sys.stderr)
+    max_seconds = args.hours * 3600 if args.hours else None
+    trainer.run(args.steps, max_seconds=max_seconds, progress=not args.no_progress)
+    if args.export:
+        trainer.export(args.export, extra={"sources": [s.name for s in sources],
+                                           "validation": sorted(val_names)})
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m ipfn_fast.train``; the ``ipfn-fast train`` subcommand goes
+    through :mod:`ipfn_fast.cli`'s error handling instead."""
+    from ipfn_fast.cli import main as cli_main
+
+    return cli_main(["train", *(sys.argv[1:] if argv is None else argv)])

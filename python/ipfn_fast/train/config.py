@@ -1,0 +1,120 @@
+"""What defines a training run: :class:`TrainConfig` (saved in every checkpoint)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+__all__ = ["PRECISIONS", "SAMPLINGS", "TrainConfig"]
+
+#: Surface sampling patterns of the training clouds (see :mod:`ipfn_fast.sampling`).
+SAMPLINGS = ("poisson", "uniform", "uneven", "scanline")
+
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run (saved in every checkpoint).
+
+    Noise model of a training instance (one noisy copy of one clean cloud): with probability
+    ``clean_share`` no noise at all (the adaptive targets are then the input itself, which
+    teaches the network to leave clean surfaces alone); else with probability ``low_share``
+    a low level, log-uniform in ``low_sigma_range``; else uniform in ``sigma_range``. With
+    probability ``range_noise_share`` the noise is along one viewing direction (a range
+    sensor's depth error, same total variance) instead of isotropic.
+
+    Attributes:
+        patch_size: P, points of a noisy training patch; the clean patch has 1.2 P.
+        batch_size: patches per optimiser step.
+        lr: Adam learning rate (paper: 1e-4).
+        identity_start: zero the last decoder Linear of every module, so the untrained
+            network is the identity (d = 0) instead of random tanh displacements of ~0.3.
+        sigma_range: Gaussian noise std of the main component, fraction of the unit-sphere
+            radius.
+        low_sigma_range, low_share, clean_share, range_noise_share: see above.
+        sampling_weights: relative frequency of each pattern of :data:`SAMPLINGS`.
+        scale_range: random scale augmentation.
+        loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
+        precision: "float32", "bfloat16" (autocast of the network's matmuls; positions,
+            graph distances and the loss stay float32) or "auto" (bf16 where the CPU has
+            AMX or AVX512-BF16, or on a CUDA GPU with bf16, else float32).
+        patches_per_cloud: patches drawn from one noisy instance before it is redrawn.
+        streams: noisy instances alive at once (a batch mixes shapes).
+        val_every: steps between validations (each followed by a checkpoint).
+        checkpoint_every: steps between checkpoints.
+        snapshot_every: steps between model-only snapshots (0 = none).
+        val_settings: ``(sampling, noise)`` pairs of the validation clouds; the validation
+            score is the mean over clouds and settings of CD(filtered) / CD(noisy).
+        val_points: size of the validation clouds.
+        seed: seed of the whole data stream and of the weight initialisation.
+    """
+
+    patch_size: int = 1000
+    batch_size: int = 8
+    lr: float = 1e-4
+    identity_start: bool = True
+    sigma_range: tuple[float, float] = (0.005, 0.03)
+    low_sigma_range: tuple[float, float] = (0.0005, 0.005)
+    low_share: float = 0.3
+    clean_share: float = 0.1
+    range_noise_share: float = 0.25
+    sampling_weights: dict[str, float] = field(default_factory=lambda: {
+        "poisson": 0.45, "uniform": 0.15, "uneven": 0.15, "scanline": 0.25})
+    scale_range: tuple[float, float] = (0.8, 1.2)
+    loss: str = "adaptive"
+    precision: str = "auto"
+    patches_per_cloud: int = 32
+    streams: int = 4
+    val_every: int = 200
+    checkpoint_every: int = 25
+    snapshot_every: int = 0
+    val_settings: tuple[tuple[str, float], ...] = (("poisson", 0.015), ("scanline", 0.0025))
+    val_points: int = 10000
+    plateau_patience: int = 10
+    plateau_factor: float = 0.5
+    min_lr: float = 1e-7
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.loss not in ("adaptive", "fixed"):
+            raise ValueError(f"loss must be 'adaptive' or 'fixed', got {self.loss!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, "
+                             f"got {self.precision!r}")
+        if self.patch_size < 2 or self.batch_size < 1:
+            raise ValueError("patch_size must be >= 2 and batch_size >= 1")
+        for name in ("sigma_range", "low_sigma_range", "scale_range"):
+            lo, hi = (float(s) for s in getattr(self, name))
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be (low, high) with 0 <= low <= high, "
+                                 f"got {getattr(self, name)}")
+            setattr(self, name, (lo, hi))
+        if self.low_sigma_range[0] <= 0:
+            raise ValueError("low_sigma_range must start above 0 (it is log-uniform)")
+        for name in ("low_share", "clean_share", "range_noise_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.low_share + self.clean_share > 1:
+            raise ValueError("low_share + clean_share must be <= 1")
+        unknown = set(self.sampling_weights) - set(SAMPLINGS)
+        if unknown or not any(w > 0 for w in self.sampling_weights.values()):
+            raise ValueError(f"sampling_weights must give positive weight to some of "
+                             f"{', '.join(SAMPLINGS)}, got {self.sampling_weights}")
+        self.sampling_weights = {k: float(v) for k, v in self.sampling_weights.items()}
+        settings = []
+        for sampling, noise in self.val_settings:
+            if sampling not in SAMPLINGS or not float(noise) > 0:
+                raise ValueError(f"val_settings must be (sampling, noise > 0) pairs with a "
+                                 f"sampling of {', '.join(SAMPLINGS)}, got {self.val_settings}")
+            settings.append((str(sampling), float(noise)))
+        self.val_settings = tuple(settings)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        from ipfn_fast.nn.model import dataclass_from_dict
+
+        return dataclass_from_dict(cls, data, "train config")

@@ -1,0 +1,268 @@
+"""Training data: clean clouds of the meshes (:class:`CloudBank`) and noisy / clean patch
+pairs drawn from them (:class:`PatchSampler`), a pure function of ``(seed, index)``.
+
+Every random choice (shape, sampling pattern, rotation, scale, noise level and kind, seed
+point) is drawn from a numpy generator seeded with ``[seed, purpose, counter]``, so a
+checkpoint needs no data-loader state to resume exactly.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ipfn_fast import ops
+from ipfn_fast.geometry import PATCH_RADIUS, patch_scales, unit_sphere
+from ipfn_fast.train.config import SAMPLINGS, TrainConfig
+
+__all__ = [
+    "MESH_SUFFIXES",
+    "POINT_SUFFIXES",
+    "CloudBank",
+    "PatchSampler",
+    "list_sources",
+    "random_rotation",
+    "rng_for",
+]
+
+# Purposes of the seeded generators: keeps the streams independent of each other.
+RNG_CLOUD, RNG_PATCH, RNG_TARGET, RNG_VAL = 1, 2, 3, 4
+
+MESH_SUFFIXES = {".obj", ".off", ".stl", ".ply", ".glb", ".gltf", ".3mf", ".dae"}
+POINT_SUFFIXES = {".xyz", ".txt", ".npy", ".pcd", ".las", ".laz", ".pts"}
+
+
+def rng_for(seed: int, purpose: int, counter: int) -> np.random.Generator:
+    """The generator of one purpose (``RNG_*``) and counter (step, patch, instance)."""
+    return np.random.default_rng([seed, purpose, counter])
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Rotation about x, then y, then z, each angle uniform in [-180, 180) degrees."""
+    ax, ay, az = rng.uniform(-np.pi, np.pi, size=3)
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    rot_x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    rot_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rot_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rot_z @ rot_y @ rot_x
+
+
+def _is_point_file(path: Path) -> bool:
+    """Point clouds are told from meshes by extension; a .ply is a mesh if it has faces."""
+    suffix = path.suffix.lower()
+    if suffix in POINT_SUFFIXES:
+        return True
+    if suffix == ".ply":
+        import trimesh
+
+        loaded = trimesh.load(path, process=False)
+        return not (hasattr(loaded, "faces") and len(loaded.faces) > 0)
+    return False
+
+
+def list_sources(paths: list[str]) -> list[Path]:
+    """Files and the mesh / point-cloud files of folders, sorted; ValueError if missing."""
+    sources = []
+    for item in paths:
+        path = Path(item)
+        if path.is_dir():
+            sources += sorted(p for p in path.iterdir()
+                              if p.suffix.lower() in MESH_SUFFIXES | POINT_SUFFIXES)
+        elif path.exists():
+            sources.append(path)
+        else:
+            raise ValueError(f"{item}: training source does not exist")
+    return sources
+
+
+class CloudBank:
+    """Clean clouds in unit-sphere coordinates, by sampling pattern, cached on disk.
+
+    Args:
+        sources: mesh files (anything trimesh reads) and/or clean point-cloud files
+            (read with :func:`ipfn_fast.io.read_points`; used as they are, as "poisson").
+        resolutions: points per sample of each mesh (paper: 10K, 30K, 50K).
+        samplings: patterns of :data:`ipfn_fast.sampling.SAMPLINGS` to draw for every mesh
+            and resolution.
+        cache_dir: where the samples are cached as ``.npy`` (None: no cache).
+        seed: seed of the samples.
+
+    Attributes:
+        clouds: ``{sampling: [(N, 3) float32 unit-sphere clouds]}``; names likewise.
+    """
+
+    def __init__(self, sources: list[str | Path], resolutions=(10000, 30000, 50000),
+                 cache_dir: str | Path | None = None, seed: int = 0,
+                 samplings: tuple[str, ...] = ("poisson",)):
+        from ipfn_fast.sampling import load_mesh, sample_surface
+
+        unknown = set(samplings) - set(SAMPLINGS)
+        if unknown:
+            raise ValueError(f"samplings must be among {', '.join(SAMPLINGS)}, got {sorted(unknown)}")
+        self.clouds: dict[str, list[np.ndarray]] = {s: [] for s in samplings}
+        self.names: dict[str, list[str]] = {s: [] for s in samplings}
+        cache = Path(cache_dir) if cache_dir else None
+        if cache:
+            cache.mkdir(parents=True, exist_ok=True)
+        for source in sources:
+            source = Path(source)
+            if _is_point_file(source):
+                from ipfn_fast.io import read_points
+
+                cloud = read_points(source).xyz
+                cloud = cloud[np.isfinite(cloud).all(1)]
+                first = samplings[0]
+                self.clouds[first].append(unit_sphere(cloud, str(source)).apply(cloud)
+                                          .astype(np.float32))
+                self.names[first].append(source.name)
+                continue
+            mesh = None
+            for n in resolutions:
+                for sampling in samplings:
+                    tag = "" if sampling == "poisson" else f".{sampling}"
+                    cached = cache / f"{source.name}.{n}.{seed}{tag}.npy" if cache else None
+                    if cached is not None and cached.exists():
+                        cloud = np.load(cached)
+                    else:
+                        if mesh is None:
+                            vertices, faces = load_mesh(source)
+                            mesh = (unit_sphere(vertices, str(source)).apply(vertices), faces)
+                        cloud = sample_surface(mesh[0], mesh[1], n, sampling,
+                                               seed=seed).astype(np.float32)
+                        if cached is not None:
+                            tmp = cached.with_suffix(".tmp.npy")
+                            np.save(tmp, cloud)
+                            os.replace(tmp, cached)
+                    self.clouds[sampling].append(cloud)
+                    self.names[sampling].append(f"{source.name}@{n}:{sampling}")
+        if not any(self.clouds.values()):
+            raise ValueError("no training shapes: give at least one mesh or point-cloud file")
+
+    def all_clouds(self) -> list[np.ndarray]:
+        return [c for clouds in self.clouds.values() for c in clouds]
+
+    def all_names(self) -> list[str]:
+        return [n for names in self.names.values() for n in names]
+
+
+@dataclass
+class _Instance:
+    noisy: np.ndarray  # (N, 3) float32, augmented clean + noise
+    clean: np.ndarray  # (N, 3) float32, augmented clean
+    sigma0: float  # noise std in the instance's units (already multiplied by its scale)
+    noisy_tree: ops.KDTree
+    clean_tree: ops.KDTree
+
+
+def draw_sigma(rng: np.random.Generator, config: TrainConfig) -> float:
+    """Noise std of one instance (fraction of the unit-sphere radius), see TrainConfig."""
+    u = rng.uniform()
+    if u < config.clean_share:
+        return 0.0
+    if u < config.clean_share + config.low_share:
+        lo, hi = config.low_sigma_range
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    return float(rng.uniform(*config.sigma_range))
+
+
+def add_training_noise(clean: np.ndarray, sigma: float, rng: np.random.Generator,
+                       range_noise_share: float) -> np.ndarray:
+    """Isotropic Gaussian noise of std ``sigma`` per axis, or (with probability
+    ``range_noise_share``) noise along one random viewing direction with the same total
+    variance (std ``sqrt(3) sigma``): a range sensor's depth error."""
+    if sigma == 0:
+        rng.uniform()  # keep the draws of the stream aligned whatever the noise
+        return clean.copy()
+    if rng.uniform() < range_noise_share:
+        view = rng.standard_normal(3)
+        view /= np.linalg.norm(view)
+        depth = rng.normal(0.0, np.sqrt(3.0) * sigma, size=len(clean))
+        return clean + depth[:, None] * view[None, :]
+    return clean + rng.normal(0.0, sigma, size=clean.shape)
+
+
+class PatchSampler:
+    """Noisy / clean training patch pairs as in SPEC section 4, a pure function of the index.
+
+    Patch ``g`` belongs to stream ``g % streams``; each stream redraws its noisy instance
+    (random sampling pattern, shape, rotation, scale, noise level and kind) every
+    ``patches_per_cloud`` patches. With ``patch_radius`` set, each pair is scaled by the
+    noisy patch's radius exactly as :func:`ipfn_fast.pipeline.filter_patches` scales
+    patches at inference (:func:`ipfn_fast.geometry.patch_scales`).
+    """
+
+    def __init__(self, bank: CloudBank, config: TrainConfig,
+                 patch_radius: float | None = PATCH_RADIUS):
+        self.bank = bank
+        self.config = config
+        self.patch_radius = patch_radius
+        self._instances: dict[int, tuple[int, _Instance]] = {}
+        weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
+        if not any(w > 0 for w in weights.values()):
+            # A bank of one pattern (e.g. point-cloud sources): use what there is.
+            weights = {s: 1.0 for s, c in bank.clouds.items() if c}
+        self._samplings = [s for s in weights if weights[s] > 0]
+        total = sum(weights[s] for s in self._samplings)
+        self._sampling_p = np.array([weights[s] / total for s in self._samplings])
+
+    def _instance(self, stream: int, instance_id: int) -> _Instance:
+        held = self._instances.get(stream)
+        if held is not None and held[0] == instance_id:
+            return held[1]
+        cfg = self.config
+        rng = rng_for(cfg.seed, RNG_CLOUD, instance_id)
+        sampling = self._samplings[rng.choice(len(self._samplings), p=self._sampling_p)]
+        pool = self.bank.clouds[sampling]
+        clean = pool[rng.integers(len(pool))].astype(np.float64)
+        scale = rng.uniform(*cfg.scale_range)
+        clean = (clean @ random_rotation(rng).T) * scale
+        sigma0 = draw_sigma(rng, cfg) * scale
+        noisy = add_training_noise(clean, sigma0, rng, cfg.range_noise_share)
+        clean32, noisy32 = clean.astype(np.float32), noisy.astype(np.float32)
+        inst = _Instance(noisy32, clean32, float(sigma0), ops.KDTree(noisy32), ops.KDTree(clean32))
+        self._instances[stream] = (instance_id, inst)
+        return inst
+
+    def patch(self, index: int):
+        """Patch pair number ``index``: ``(noisy (P,3), clean (1.2P,3), weights (P,), sigma0)``,
+        both centred on the seed (a noisy point) and in network units, weights summing to 1,
+        sigma0 the noise std in network units."""
+        from ipfn_fast.ops import patch_weights
+
+        cfg = self.config
+        stream = index % cfg.streams
+        instance_id = stream + cfg.streams * ((index // cfg.streams) // cfg.patches_per_cloud)
+        inst = self._instance(stream, instance_id)
+        rng = rng_for(cfg.seed, RNG_PATCH, index)
+        n_points = len(inst.noisy)
+        patch_size = min(cfg.patch_size, n_points)
+        clean_size = min(round(1.2 * patch_size), n_points)
+        seed_point = inst.noisy[rng.integers(n_points)][None, :]
+        idx, sq = inst.noisy_tree.query(seed_point, patch_size)
+        cidx, _ = inst.clean_tree.query(seed_point, clean_size)
+        noisy = inst.noisy[idx[0]] - seed_point
+        clean = inst.clean[cidx[0]] - seed_point
+        # The same Gaussian weights as stitching (r_s = r / 3), normalised to sum 1.
+        weights = patch_weights(sq).astype(np.float64)[0]
+        weights /= weights.sum()
+        sigma0 = inst.sigma0
+        if self.patch_radius is not None:
+            s = float(patch_scales(sq, self.patch_radius)[0])
+            noisy, clean, sigma0 = noisy / s, clean / s, sigma0 / s
+        return noisy, clean, weights.astype(np.float32), sigma0
+
+    def batch(self, step: int):
+        """Batch of step ``step`` as torch tensors: noisy (B,P,3), clean (B,1.2P,3),
+        weights (B,P), sigma0 (B,) float64 numpy."""
+        import torch
+
+        b = self.config.batch_size
+        items = [self.patch(step * b + i) for i in range(b)]
+        noisy = torch.from_numpy(np.stack([it[0] for it in items]).astype(np.float32))
+        clean = torch.from_numpy(np.stack([it[1] for it in items]).astype(np.float32))
+        weights = torch.from_numpy(np.stack([it[2] for it in items]))
+        sigma0 = np.array([it[3] for it in items])
+        return noisy, clean, weights, sigma0

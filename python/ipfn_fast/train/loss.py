@@ -1,0 +1,78 @@
+"""The loss with adaptive ground truth, :math:`L_a` (SPEC section 4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["adaptive_loss", "target_sigmas"]
+
+
+def target_sigmas(sigma0: np.ndarray, num_modules: int, loss: str = "adaptive") -> list[np.ndarray]:
+    """Noise std of the target of each IterationModule (SPEC section 4).
+
+    ``sigma_t = sigma_0 / delta^t`` with ``delta = 16 / T`` for ``t = 1 .. T-1`` and 0 for the
+    last module; all zeros for the fixed-target ablation. ``sigma0``: ``(B,)``.
+    """
+    delta = 16.0 / num_modules
+    sigmas = []
+    for t in range(1, num_modules + 1):
+        if loss == "fixed" or t == num_modules:
+            sigmas.append(np.zeros_like(sigma0))
+        else:
+            sigmas.append(sigma0 / delta**t)
+    return sigmas
+
+
+def _nearest_in_batch(queries: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """For every query point the nearest target point of the same patch.
+
+    ``queries (B, N, 3)``, ``targets (B, M, 3)`` -> ``(B, N, 3)`` (no gradient to targets'
+    choice; the index is a constant of the loss). Distances in float32 even under autocast.
+    """
+    with torch.no_grad():
+        index = torch.cdist(queries.detach().float(), targets.float()).argmin(dim=-1)
+    return targets.gather(1, index.unsqueeze(-1).expand(-1, -1, 3))
+
+
+def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch.Tensor,
+                  weights: torch.Tensor, sigma0: np.ndarray, rng: np.random.Generator,
+                  loss: str = "adaptive") -> tuple[torch.Tensor, list[float]]:
+    r"""Loss with adaptive ground truth, :math:`L_a = \sum_t L^{(t)}` (SPEC section 4).
+
+    :math:`L^{(t)} = \sum_i w_i \| d_i^{(t)} - (NN(x_i^{(t-1)}, Y^{(t)}) - x_i^{(t-1)}) \|^2`
+    with :math:`Y^{(t)} = Y + \sigma_t \xi` (fresh :math:`\xi` each time), mean over the batch.
+    Note :math:`d^{(t)} - (NN - x^{(t-1)}) = x^{(t)} - NN`; gradients flow through the chain.
+    A clean input (``sigma0 = 0``) has every target equal to Y: the identity is learnt.
+
+    Args:
+        outputs: the T patches :math:`x^{(1)}..x^{(T)}`, each ``(B, P, 3)`` (float32).
+        noisy: :math:`x^{(0)}`, ``(B, P, 3)``.
+        clean: Y, ``(B, M, 3)``.
+        weights: ``(B, P)``, rows sum to 1.
+        sigma0: ``(B,)`` input noise std of every patch (network units).
+        rng: source of the target noise :math:`\xi`.
+        loss: "adaptive" or "fixed" (:math:`L_b`: Y at every t).
+
+    Returns:
+        The scalar loss and the per-module values (floats).
+    """
+    sigmas = target_sigmas(np.asarray(sigma0, dtype=np.float64), len(outputs), loss)
+    previous = noisy
+    total = noisy.new_zeros((), dtype=torch.float32)
+    per_module = []
+    for x_t, sigma_t in zip(outputs, sigmas):
+        x_t = x_t.float()
+        if np.any(sigma_t > 0):
+            # Drawn on the CPU from the seeded generator: the same targets on every device.
+            xi = torch.from_numpy(rng.standard_normal(clean.shape).astype(np.float32)).to(clean.device)
+            sigma = torch.from_numpy(sigma_t.astype(np.float32)).to(clean.device)
+            target = clean + sigma[:, None, None] * xi
+        else:
+            target = clean
+        matched = _nearest_in_batch(previous, target)
+        module_loss = (weights * (x_t - matched).pow(2).sum(-1)).sum(-1).mean()
+        total = total + module_loss
+        per_module.append(float(module_loss.detach()))
+        previous = x_t
+    return total, per_module

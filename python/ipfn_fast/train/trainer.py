@@ -1,0 +1,314 @@
+"""The training loop: Adam + ReduceLROnPlateau on a validation score, exact resume."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ipfn_fast.nn import IterativePFN, ModelConfig
+from ipfn_fast.train.checkpoint import (
+    flatten_optimizer,
+    read_checkpoint,
+    unflatten_optimizer,
+    write_checkpoint,
+)
+from ipfn_fast.train.config import TrainConfig
+from ipfn_fast.train.data import RNG_TARGET, RNG_VAL, CloudBank, PatchSampler, rng_for
+from ipfn_fast.train.loss import adaptive_loss
+
+__all__ = ["Trainer", "bf16_supported", "resolve_precision"]
+
+
+def bf16_supported(device: torch.device) -> bool:
+    """True where bf16 matmuls run natively: a CPU with AMX-BF16 or AVX512-BF16 (read from
+    /proc/cpuinfo; elsewhere oneDNN would emulate bf16, slower than float32), or a CUDA GPU
+    that reports bf16 support."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return " amx_bf16" in flags or " avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype:
+    """"auto" / "float32" / "bfloat16" -> the autocast dtype (float32 = no autocast)."""
+    if precision == "float32":
+        return torch.float32
+    if precision == "bfloat16":
+        return torch.bfloat16
+    if precision == "auto":
+        return torch.bfloat16 if bf16_supported(device) else torch.float32
+    raise ValueError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")
+
+
+class Trainer:
+    """Adam + ReduceLROnPlateau on the validation score, exact resume.
+
+    Args:
+        model_config: architecture to train (its ``patch_radius`` decides how patches are
+            scaled, at training and at inference alike).
+        train_config: data and optimisation settings.
+        bank: training clouds.
+        run_dir: ``checkpoint.safetensors`` (resumable), ``best.safetensors`` (best
+            validation score), ``log.csv``.
+        val_banks: ``{sampling: CloudBank}`` of clean validation clouds for the samplings
+            of ``train_config.val_settings``.
+        device: where the network and the loss run (patches are built on the CPU).
+    """
+
+    def __init__(self, model_config: ModelConfig, train_config: TrainConfig, bank: CloudBank,
+                 run_dir: str | Path, val_banks: dict[str, CloudBank] | None = None,
+                 device: str | torch.device | None = None):
+        self.model_config = model_config
+        self.config = train_config
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(train_config.seed)
+        self.device = torch.device(device or "cpu")
+        self.autocast_dtype = resolve_precision(train_config.precision, self.device)
+        self.model = IterativePFN(model_config)
+        if train_config.identity_start:
+            with torch.no_grad():
+                for module in self.model.iteration_modules:
+                    last = [m for m in module.decoder if isinstance(m, torch.nn.Linear)][-1]
+                    last.weight.zero_()
+                    last.bias.zero_()
+        self.model.to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train_config.lr)
+        self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            self.optimizer, mode="min", factor=train_config.plateau_factor,
+            patience=train_config.plateau_patience, min_lr=train_config.min_lr)
+        self.sampler = PatchSampler(bank, train_config, model_config.patch_radius)
+        self.val_banks = val_banks or {}
+        self.step = 0
+        self.train_seconds = 0.0
+        self.best_val = math.inf
+        self.init_from: str | None = None
+
+    def _autocast(self):
+        if self.autocast_dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+    # -- one optimiser step ------------------------------------------------------------
+    def train_step(self) -> tuple[float, list[float]]:
+        self.model.train()
+        noisy, clean, weights, sigma0 = self.sampler.batch(self.step)
+        noisy, clean, weights = (t.to(self.device, non_blocking=True) for t in (noisy, clean, weights))
+        with self._autocast():
+            outputs = self.model(noisy, return_all=True)
+        rng = rng_for(self.config.seed, RNG_TARGET, self.step)
+        loss, per_module = adaptive_loss(outputs, noisy, clean, weights, sigma0, rng, self.config.loss)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        return float(loss.detach()), per_module
+
+    def validate(self) -> tuple[float, dict[str, float]]:
+        """Validation score: mean over clouds and settings of CD(filtered) / CD(noisy), fixed
+        noise and seeds; and the mean absolute CD of each setting (``"sampling@noise"``)."""
+        from ipfn_fast.metrics import chamfer_distance
+        from ipfn_fast.noise import add_noise
+        from ipfn_fast.pipeline import denoise
+
+        ratios, per_setting = [], {}
+        self.model.eval()
+        for s_index, (sampling, noise) in enumerate(self.config.val_settings):
+            bank = self.val_banks.get(sampling)
+            if bank is None:
+                continue
+            cds = []
+            for i, clean in enumerate(bank.all_clouds()):
+                seed = int(rng_for(self.config.seed, RNG_VAL, 1000 * s_index + i).integers(2**31))
+                noisy = add_noise(clean, "gaussian", noise, seed=seed)
+                filtered = denoise(noisy, model=self.model, device=self.device)
+                cd = chamfer_distance(filtered, clean)
+                ratios.append(cd / chamfer_distance(noisy, clean))
+                cds.append(cd)
+            per_setting[f"{sampling}@{noise:g}"] = float(np.mean(cds))
+        score = float(np.mean(ratios)) if ratios else math.nan
+        return score, per_setting
+
+    # -- checkpoints ---------------------------------------------------------------------
+    def _meta(self, with_optimizer: bool) -> tuple[dict[str, torch.Tensor], dict]:
+        tensors = {f"model.{k}": v.detach().cpu().contiguous()
+                   for k, v in self.model.state_dict().items()}
+        opt_meta = None
+        if with_optimizer:
+            opt_tensors, opt_meta = flatten_optimizer(self.optimizer.state_dict())
+            tensors.update(opt_tensors)
+        meta = {
+            "model_config": self.model_config.to_dict(),
+            "train_config": self.config.to_dict(),
+            "step": self.step,
+            "samples_seen": self.step * self.config.batch_size,
+            "train_seconds": self.train_seconds,
+            "best_val": self.best_val,
+            "optimizer": opt_meta,
+            "scheduler": self.scheduler.state_dict(),
+            "init_from": self.init_from,
+            # All randomness of the run is drawn from seeded numpy generators.
+        }
+        return tensors, meta
+
+    def save(self, name: str = "checkpoint", model_only: bool = False) -> Path:
+        """Write ``run_dir/name.safetensors`` atomically (one file); ``model_only`` leaves
+        out the optimiser (a snapshot: exportable, not resumable)."""
+        tensors, meta = self._meta(with_optimizer=not model_only)
+        return write_checkpoint(self.run_dir / f"{name}.safetensors", tensors, meta)
+
+    def load(self, name: str = "checkpoint") -> bool:
+        """Resume from ``run_dir/name.safetensors`` if present; True when resumed."""
+        path = self.run_dir / f"{name}.safetensors"
+        if not path.exists():
+            return False
+        tensors, meta = read_checkpoint(path, device=str(self.device))
+        if meta.get("optimizer") is None:
+            raise ValueError(f"{path} is a model-only snapshot; it cannot resume a run")
+        saved_config = ModelConfig.from_dict(meta["model_config"])
+        if saved_config != self.model_config:
+            raise ValueError(f"{path}: checkpoint has model config {saved_config}, "
+                             f"not the requested {self.model_config}")
+        self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        self.optimizer.load_state_dict(unflatten_optimizer(
+            {k: v for k, v in tensors.items() if k.startswith("optim.")}, meta["optimizer"]))
+        self.scheduler.load_state_dict(meta["scheduler"])
+        self.step = int(meta["step"])
+        self.train_seconds = float(meta["train_seconds"])
+        self.best_val = float(meta["best_val"])
+        self.init_from = meta.get("init_from")
+        return True
+
+    def init_weights_from(self, weights: str | Path) -> None:
+        """Start a new run from the weights of a model file (``.safetensors`` of
+        :func:`ipfn_fast.save_model` or a checkpoint): a warm start. The architecture must
+        match except for the input scaling (``patch_radius``), which this run's config sets.
+
+        Raises:
+            ValueError: the run has already taken steps, or the architectures differ.
+        """
+        from dataclasses import replace
+
+        from ipfn_fast.weights import load_model
+
+        if self.step:
+            raise ValueError("init_weights_from starts a new run; this one is at step "
+                             f"{self.step}")
+        if Path(weights).suffix == ".safetensors" and Path(weights).with_suffix(".json").is_file():
+            source = load_model(weights)
+        else:  # a training checkpoint (one file) rather than a model file pair
+            tensors, meta = read_checkpoint(weights)
+            source = IterativePFN(ModelConfig.from_dict(meta["model_config"]))
+            source.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        mine = replace(self.model_config, preset="custom", patch_radius=None)
+        theirs = replace(source.config, preset="custom", patch_radius=None)
+        if mine != theirs:
+            raise ValueError(f"{weights}: architecture {source.config} does not match "
+                             f"{self.model_config}")
+        self.model.load_state_dict(source.state_dict())
+        self.init_from = str(weights)
+
+    def set_lr(self, lr: float) -> None:
+        """Set the learning rate by hand (a manual step of the schedule, e.g. on resume).
+
+        ReduceLROnPlateau keeps its best value and patience counter; it goes on reducing from
+        ``lr``. The change shows in ``log.csv``'s ``lr`` column from the next row on."""
+        if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a positive number, got {lr!r}")
+        for group in self.optimizer.param_groups:
+            group["lr"] = float(lr)
+        self.scheduler._last_lr = [float(lr)] * len(self.optimizer.param_groups)
+
+    def export(self, path: str | Path, extra: dict | None = None) -> None:
+        """Write the model alone (eval weights) with :func:`ipfn_fast.save_model`."""
+        from ipfn_fast.weights import save_model
+
+        facts = {
+            "samples_seen": self.step * self.config.batch_size,
+            "steps": self.step,
+            "cpu_hours": self.train_seconds / 3600.0,
+            "threads": torch.get_num_threads(),
+            "best_val": self.best_val,
+            "train_config": self.config.to_dict(),
+            "init_from": self.init_from,
+        }
+        facts.update(extra or {})
+        save_model(self.model, path, training=facts)
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self, max_steps: int, max_seconds: float | None = None, progress: bool = True,
+            log_every: int = 10) -> None:
+        """Train until ``max_steps`` total steps or ``max_seconds`` of this call; validate and
+        checkpoint every ``val_every`` steps and at the end."""
+        log_path = self.run_dir / "log.csv"
+        new_log = not log_path.exists()
+        settings = [f"{s}@{n:g}" for s, n in self.config.val_settings]
+        log = open(log_path, "a", newline="")  # noqa: SIM115 - closed in the finally below
+        writer = csv.writer(log)
+        if new_log:
+            writer.writerow(["step", "samples_seen", "train_seconds", "lr", "loss",
+                             *[f"loss_t{t + 1}" for t in range(self.model_config.num_modules)],
+                             "val_score", *[f"val_cd_{s}" for s in settings]])
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=max_steps, initial=self.step, desc="train", dynamic_ncols=True)
+        start = time.monotonic()
+        running = None
+        # SIGTERM (a scheduler's preemption, `kill`) ends the run after the current step with
+        # a checkpoint, like Ctrl-C; background jobs ignore SIGINT, so both are needed.
+        stop = {"requested": False}
+        previous_handler = None
+        if threading.current_thread() is threading.main_thread():
+            previous_handler = signal.signal(signal.SIGTERM, lambda *_: stop.update(requested=True))
+        try:
+            while self.step < max_steps and not stop["requested"]:
+                if max_seconds is not None and time.monotonic() - start > max_seconds:
+                    break
+                t0 = time.monotonic()
+                loss, per_module = self.train_step()
+                self.train_seconds += time.monotonic() - t0
+                running = loss if running is None else 0.98 * running + 0.02 * loss
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{running:.3e}", lr=self.optimizer.param_groups[0]["lr"])
+                val, per_setting = "", {}
+                if self.step % self.config.val_every == 0:
+                    score, per_setting = self.validate()
+                    if not math.isnan(score):
+                        self.scheduler.step(score)
+                        if score < self.best_val:
+                            self.best_val = score
+                            self.save("best", model_only=True)
+                    val = score
+                if self.step % self.config.val_every == 0 or self.step % self.config.checkpoint_every == 0:
+                    self.save()
+                if self.config.snapshot_every and self.step % self.config.snapshot_every == 0:
+                    self.save(f"snapshots/step_{self.step:06d}", model_only=True)
+                if self.step % log_every == 0 or val != "":
+                    writer.writerow([self.step, self.step * self.config.batch_size,
+                                     round(self.train_seconds, 2),
+                                     self.optimizer.param_groups[0]["lr"], loss, *per_module, val,
+                                     *[per_setting.get(s, "") for s in settings]])
+                    log.flush()
+        finally:
+            if previous_handler is not None:
+                signal.signal(signal.SIGTERM, previous_handler)
+            if bar is not None:
+                bar.close()
+            self.save()
+            log.close()

@@ -1,0 +1,50 @@
+"""The shipped ``default`` weights, loaded from the installed package, really denoise.
+
+A broken, missing or mis-packaged weights file fails here: a noisy procedural surface (no
+file from outside the repository) must come out clearly closer to the clean surface.
+"""
+
+from __future__ import annotations
+
+import ipfn_fast
+import numpy as np
+import pytest
+import trimesh
+from ipfn_fast.metrics import chamfer_distance, point_to_mesh_distance
+from ipfn_fast.noise import add_noise
+from ipfn_fast.sampling import poisson_disk_sample
+
+
+@pytest.fixture(scope="module")
+def surface():
+    # A torus with a bump field: curvature of both signs and no sharp edges, not a training
+    # mesh. 5000 points keep the test at a few seconds on 2 cores.
+    mesh = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
+    v = np.asarray(mesh.vertices)
+    v = v * (1.0 + 0.04 * np.sin(5 * np.arctan2(v[:, 1], v[:, 0])))[:, None]
+    faces = np.asarray(mesh.faces)
+    return v, faces, poisson_disk_sample(v, faces, 5000, seed=3)
+
+
+def test_default_weights_come_from_the_installed_package():
+    from ipfn_fast.weights import read_model_info, resolve_weights_path
+
+    path = resolve_weights_path(None).with_suffix(".safetensors")
+    assert path.is_file() and path.parent.name == "weights"
+    assert path.parent.parent == __import__("pathlib").Path(ipfn_fast.__file__).parent
+    info = read_model_info(None)
+    assert info["num_parameters"] > 100_000
+
+
+@pytest.mark.parametrize("noise", [0.01, 0.02])
+def test_default_weights_lower_the_error_of_a_noisy_surface(surface, noise):
+    v, faces, clean = surface
+    noisy = add_noise(clean, "gaussian", noise, seed=11)
+    out = ipfn_fast.denoise(noisy, device="cpu")
+    cd_in, cd_out = chamfer_distance(noisy, clean), chamfer_distance(out, clean)
+    p2m_in = point_to_mesh_distance(noisy, v, faces)
+    p2m_out = point_to_mesh_distance(out, v, faces)
+    # Measured with the v0.1 weights (CD / P2M x 1e5): 1 %: 52.7 / 18.5 -> 36.4 / 5.0,
+    # 2 %: 121.7 / 59.2 -> 66.5 / 13.2. A model that does nothing, or harm, fails.
+    assert cd_out < 0.8 * cd_in, (cd_in, cd_out)
+    assert p2m_out < 0.5 * p2m_in, (p2m_in, p2m_out)
