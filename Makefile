@@ -20,7 +20,8 @@ develop:
 # on Debian 12 (glibc 2.36), so manylinux_2_28 is refused there. Build in a manylinux
 # container (or with maturin --zig) and pass MANYLINUX=manylinux_2_28 for older systems.
 MANYLINUX ?= manylinux_2_34
-MATURIN ?= $(PYTHON) -m maturin
+# The maturin script on PATH (pip puts it beside python3), else the module.
+MATURIN ?= $(shell command -v maturin 2>/dev/null || echo $(PYTHON) -m maturin)
 wheel:
 	rm -f dist/ipfn_fast-*.whl
 	$(MATURIN) build --release --compatibility $(MANYLINUX) --out dist

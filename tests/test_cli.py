@@ -68,7 +68,7 @@ def test_denoise_keeps_nan_rows_and_attributes(tmp_path, fake, organized_pcd, ca
     assert (res.meta["width"], res.meta["height"]) == (6, 5)
     assert fake.kwargs["nan_policy"] == "keep" and fake.kwargs["niters"] == 2
     assert fake.kwargs["patch_size"] == 20 and fake.kwargs["seed_k"] == 3
-    assert fake.kwargs["progress"] is False
+    assert fake.kwargs["progress"] is False and fake.kwargs["precision"] == "auto"
     assert "wrote" in capsys.readouterr().out
 
 

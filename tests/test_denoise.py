@@ -45,6 +45,8 @@ def assert_mostly_close(actual, expected, radius, tol=1e-4):
 
 
 def run(points, model, **kw):
+    # float32: compared with the float32 oracles; bf16 has its own tests.
+    kw.setdefault("precision", "float32")
     return ipfn_fast.denoise(points, model, patch_size=PATCH, device="cpu", **kw)
 
 
@@ -192,7 +194,7 @@ def test_coverage_of_isolated_points(model):
     assert not covered.all(), "the test needs points the FPS patches miss"
     covered[plan.indices.ravel()] = True
     assert covered.all() and plan.num_patches > plan.num_fps_seeds
-    out = ipfn_fast.denoise(points, model, patch_size=PATCH, seed_k=0.5, device="cpu")
+    out = run(points, model, seed_k=0.5)
     # The isolated points are filtered by the patches added for them, like every other point.
     expected = oracle(points, model, seed_k=0.5)
     assert_mostly_close(out, expected, _radius(points))
@@ -291,3 +293,32 @@ def test_the_result_does_not_depend_on_units_or_position(cloud, model):
     base = run(cloud.astype(np.float64), model)
     moved = run(cloud.astype(np.float64) * 1000.0 + np.array([4.9e6, 5.2e6, 300.0]), model)
     assert_mostly_close((moved - np.array([4.9e6, 5.2e6, 300.0])) / 1000.0, base, _radius(cloud))
+
+
+def test_bfloat16_copy_keeps_the_first_layer_and_the_source(model):
+    fused = model.fuse()
+    b16 = fused.with_precision(torch.bfloat16)
+    assert fused.dtype == torch.float32 and b16.dtype == torch.bfloat16
+    assert fused.with_precision(torch.float32) is fused
+    for module in b16.iteration_modules:
+        assert module.convs[0].point_weight_t.dtype == torch.float32  # coordinates: float32
+        assert all(c.point_weight_t.dtype == torch.bfloat16 for c in module.convs[1:])
+        assert module.last_conv.edge_weight_t.dtype == torch.bfloat16
+    x = 0.2 * torch.randn(2, PATCH, 3)
+    with torch.inference_mode():
+        out = b16(x)
+    assert out.dtype == torch.float32 and out.shape == x.shape
+
+
+def test_precision_option(cloud, model):
+    f32 = run(cloud, model, precision="float32")
+    b16 = run(cloud, model, precision="bfloat16")
+    assert b16.dtype == cloud.dtype and np.isfinite(b16).all()
+    # Random weights amplify rounding; the bf16 result still follows the float32 one.
+    moved_f32 = np.linalg.norm(f32 - cloud, axis=1).mean()
+    assert np.linalg.norm(b16 - f32, axis=1).mean() < 0.2 * moved_f32
+    with pytest.raises(ValueError, match="precision"):
+        run(cloud, model, precision="half")
+    # The plain module runs bf16 under autocast.
+    plain = run(cloud, model, precision="bfloat16", fast=False)
+    assert np.linalg.norm(plain - f32, axis=1).mean() < 0.2 * moved_f32

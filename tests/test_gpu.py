@@ -58,9 +58,22 @@ def test_fused_network_on_cuda_matches_cpu(cloud, preset):
 
 def test_denoise_on_cuda_matches_cpu(cloud):
     model = ipfn_fast.load_model("default")
-    cpu = ipfn_fast.denoise(cloud, model, device="cpu")
-    gpu = ipfn_fast.denoise(cloud, model, device="cuda")
+    cpu = ipfn_fast.denoise(cloud, model, device="cpu", precision="float32")
+    gpu = ipfn_fast.denoise(cloud, model, device="cuda", precision="float32")
     assert _rows_off(gpu, cpu, pipeline.normalize(cloud)[1].scale) < 0.01
+
+
+def test_bfloat16_on_cuda_filters_like_float32(cloud):
+    """bf16 on the GPU (tensor cores): the same quality as float32 (CD within 1 %)."""
+    from ipfn_fast.metrics import chamfer_distance
+
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 2 * np.pi, (2, 10000))
+    clean = np.stack([(2 + np.cos(v)) * np.cos(u), (2 + np.cos(v)) * np.sin(u), np.sin(v)], 1)
+    f32 = ipfn_fast.denoise(cloud, device="cuda", precision="float32")
+    b16 = ipfn_fast.denoise(cloud, device="cuda", precision="bfloat16")
+    cd32, cd16 = chamfer_distance(f32, clean), chamfer_distance(b16, clean)
+    assert abs(cd16 - cd32) < 0.01 * cd32
 
 
 def test_torch_input_on_cuda_comes_back_on_cuda(cloud):

@@ -466,49 +466,6 @@ def test_kernels_work_after_fork():
     assert q.get(timeout=5) == [0, 1, 2, 3, 4]
 
 
-@settings(max_examples=40, deadline=None)
-@given(
-    st.integers(1, 3),
-    st.integers(2, 30),
-    st.integers(0, 5),
-    st.integers(1, 12),
-    st.booleans(),
-    st.integers(0, 2**31),
-)
-def test_select_k_smallest_parity(b, n, extra_cols, k, exclude_diagonal, seed):
-    m = n + extra_cols
-    # Few distinct values: exact ties everywhere, so the (value, index) order is checked.
-    x = np.random.default_rng(seed).integers(0, 4, (b, n, m)).astype(np.float32)
-    k = min(k, m - 1 if exclude_diagonal else m)
-    out = ipfn_fast.ops.select_k_smallest(x, k, exclude_diagonal=exclude_diagonal)
-    assert out.shape == (b, n, k) and out.dtype == np.int64
-    np.testing.assert_array_equal(out, ref.select_k_smallest_naive(x, k, exclude_diagonal))
-
-
-def test_select_k_smallest_matches_torch_topk_graph():
-    feats = torch.randn(2, 200, 16)
-    d = torch.cdist(feats, feats).pow(2)
-    out = ipfn_fast.ops.select_k_smallest(d, 8)
-    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    expect = d.topk(8, dim=-1, largest=False).indices.numpy()
-    np.testing.assert_array_equal(out, expect)
-
-
-@pytest.mark.parametrize(
-    ("call", "message"),
-    [
-        (lambda: ipfn_fast.ops.select_k_smallest(np.zeros((2, 5)), 1), "shape \\(B, N, M\\)"),
-        (lambda: ipfn_fast.ops.select_k_smallest(np.zeros((1, 5, 5)), 5), "k must be between"),
-        (lambda: ipfn_fast.ops.select_k_smallest(np.zeros((1, 6, 5)), 1), "N <= M"),
-        (lambda: ipfn_fast.ops.select_k_smallest(np.full((1, 3, 3), np.nan), 1), "finite"),
-        (lambda: ipfn_fast._core.select_k_smallest(np.zeros((1, 3, 3), np.float32), 3), "k must"),
-    ],
-)
-def test_select_k_smallest_bad_input(call, message):
-    with pytest.raises(ValueError, match=message):
-        call()
-
-
 def test_patch_weights_tiny_radius_does_not_underflow():
     # A subnormal radius once underflowed to weight 0 (found by hypothesis).
     d = np.array([[0.0, 1e-45, 1e-45]], dtype=np.float32)

@@ -48,3 +48,27 @@ def test_default_weights_lower_the_error_of_a_noisy_surface(surface, noise):
     # 2 %: 121.7 / 59.2 -> 66.5 / 13.2. A model that does nothing, or harm, fails.
     assert cd_out < 0.8 * cd_in, (cd_in, cd_out)
     assert p2m_out < 0.5 * p2m_in, (p2m_in, p2m_out)
+
+
+def test_bfloat16_matches_float32_quality(surface):
+    """The bf16 network (first layer, distances and updates in float32) filters as well as
+    float32: same CD within 1 %, and the points within a small fraction of the noise."""
+    import torch
+    from ipfn_fast.geometry import unit_sphere
+
+    clean = surface[2]
+    noisy = add_noise(clean, "gaussian", 0.01, seed=12)
+    f32 = ipfn_fast.denoise(noisy, device="cpu", precision="float32")
+    b16 = ipfn_fast.denoise(noisy, device="cpu", precision="bfloat16")
+    cd32, cd16 = chamfer_distance(f32, clean), chamfer_distance(b16, clean)
+    assert abs(cd16 - cd32) < 0.01 * cd32, (cd32, cd16)
+    moved = np.linalg.norm(b16 - f32, axis=1) / unit_sphere(noisy).scale
+    assert np.median(moved) < 0.001  # 0.1 % of the radius: a tenth of the noise
+    auto = ipfn_fast.denoise(noisy, device="cpu", precision="auto")
+    from ipfn_fast.nn.precision import bf16_supported
+
+    expected = b16 if bf16_supported("cpu") else f32
+    np.testing.assert_array_equal(auto, expected)
+    with pytest.raises(ValueError, match="precision"):
+        ipfn_fast.denoise(noisy, precision="fp16")
+    assert torch.get_default_dtype() == torch.float32

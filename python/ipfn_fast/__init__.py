@@ -14,6 +14,9 @@ Modules:
     weights: shipped weights, ``load_model`` / ``save_model``.
     train: training with the adaptive-target loss.
     io: point-cloud files (xyz, npy, ply, pcd, las/laz).
+    outliers: Open3D-exact statistical / radius outlier removal (``remove_outliers``).
+    interop: Open3D and trimesh ``PointCloud`` objects as input.
+    outlier_eval: outlier injection and scoring (``ipfn-fast eval --outliers-share``).
     metrics, noise, sampling, evaluate: the evaluation protocol.
     cli: the ``ipfn-fast`` command.
 """
@@ -28,8 +31,8 @@ from ipfn_fast import _core
 __version__ = _core.__version__
 
 _SUBMODULES = (
-    "cli", "evaluate", "geometry", "io", "metrics", "nn", "noise", "ops", "pipeline",
-    "sampling", "train", "weights",
+    "cli", "evaluate", "geometry", "interop", "io", "metrics", "nn", "noise", "ops",
+    "outlier_eval", "outliers", "pipeline", "sampling", "train", "weights",
 )
 
 # Public names -> the module that defines them (imported on first access).
@@ -47,13 +50,15 @@ _EXPORTS = {
     "nearest": "ipfn_fast.ops",
     "patch_weights": "ipfn_fast.ops",
     "stitch": "ipfn_fast.ops",
+    "remove_outliers": "ipfn_fast.outliers",
 }
 
 __all__ = [
     "IterativePFN", "KDTree", "ModelConfig", "__version__", "batched_knn", "build_patches",
-    "cli", "denoise", "evaluate", "farthest_point_sampling", "geometry", "io", "knn",
-    "load_model", "metrics", "nearest", "nn", "noise", "ops", "patch_weights", "pipeline",
-    "sampling", "save_model", "stitch", "train", "weights",
+    "cli", "denoise", "evaluate", "farthest_point_sampling", "geometry", "interop", "io",
+    "knn", "load_model", "metrics", "nearest", "nn", "noise", "ops", "outlier_eval",
+    "outliers", "patch_weights", "pipeline", "remove_outliers", "sampling", "save_model",
+    "stitch", "train", "weights",
 ]
 
 

@@ -111,12 +111,3 @@ def batched_knn_naive(points: np.ndarray, k: int, exclude_self: bool = True) -> 
             np.fill_diagonal(d, np.inf)
         out.append(_lex_order(d)[:, :k])
     return np.stack(out).astype(np.int64)
-
-
-def select_k_smallest_naive(values: np.ndarray, k: int, exclude_diagonal: bool = True) -> np.ndarray:
-    """(B, N, k) column indices of the k smallest entries per row, by a full stable sort."""
-    x = np.array(values, dtype=np.float32)
-    if exclude_diagonal:
-        n = x.shape[1]
-        x[:, np.arange(n), np.arange(n)] = np.inf
-    return np.argsort(x, axis=-1, kind="stable")[..., :k].astype(np.int64)

@@ -89,6 +89,18 @@ def _check_output(out: Path, source: Path | None, force: bool) -> None:
         raise CliError(f"{out.parent}: output directory does not exist")
 
 
+def _outlier_spec(text: str | None, option: str = "--outliers"):
+    """The parsed ``--outliers`` spec (None when absent); a bad spec is a usage error."""
+    if text is None:
+        return None
+    from ipfn_fast.outliers import parse_outlier_spec
+
+    try:
+        return parse_outlier_spec(text)
+    except ValueError as err:
+        raise CliError(f"{option}: {err}") from None
+
+
 def _cmd_denoise(args) -> int:
     if args.example:
         if len(args.paths) != 1:
@@ -108,6 +120,9 @@ def _cmd_denoise(args) -> int:
     device = _check_device(args.device)
     if args.weights is not None and not Path(args.weights).is_file():
         raise CliError(f"{args.weights}: no such weights file")
+    outlier_spec = _outlier_spec(args.outliers)
+    if args.outliers_action is not None and outlier_spec is None:
+        raise CliError("--outliers-action goes with --outliers")
     cloud = read_points(src)
     if args.save_example:
         # The bundled input, in any format, for trying the Python API on a real file.
@@ -125,15 +140,23 @@ def _cmd_denoise(args) -> int:
     xyz = cloud.xyz
     finite = np.isfinite(xyz).all(axis=1)
     start = time.perf_counter()
+    # Outliers are found first and left out of smoothing, so that they never drag a patch.
+    is_outlier = np.zeros(len(xyz), dtype=bool)
+    if outlier_spec is not None:
+        from ipfn_fast.outliers import keep_mask
+
+        is_outlier = finite & ~keep_mask(outlier_spec, xyz, finite)
+    smooth = xyz[~is_outlier] if is_outlier.any() else xyz
     try:
         filtered = np.asarray(
             denoise(
-                xyz,
+                smooth,
                 model=model,
                 patch_size=args.patch_size,
                 seed_k=args.seed_k,
                 niters=args.niters,
                 device=device,
+                precision=args.precision,
                 progress=not args.no_progress,
                 nan_policy="keep",
             ),
@@ -142,14 +165,28 @@ def _cmd_denoise(args) -> int:
     except ValueError as err:  # the library names the argument; add the file
         raise CliError(f"{src}: {err}") from None
     seconds = time.perf_counter() - start
-    if filtered.shape != xyz.shape:
-        raise CliError(f"denoise returned shape {filtered.shape}; expected {xyz.shape}")
+    if filtered.shape != smooth.shape:
+        raise CliError(f"denoise returned shape {filtered.shape}; expected {smooth.shape}")
+    if smooth is not xyz:  # outliers keep their input coordinates
+        full = xyz.copy()
+        full[~is_outlier] = filtered
+        filtered = full
     # Holes of organized clouds stay exactly as they were, whatever the filter did.
     filtered[~finite] = xyz[~finite]
-    write_points(out, cloud.with_xyz(filtered), force=args.force)
+    result = cloud.with_xyz(filtered)
+    note = ""
+    if outlier_spec is not None:
+        from ipfn_fast.outliers import apply_outlier_action
+
+        action = args.outliers_action or "drop"
+        result = apply_outlier_action(result, is_outlier, action, out)
+        count = int(is_outlier.sum())
+        note = (f"; {'dropped' if action == 'drop' else 'classified'} {count} outliers "
+                f"({100 * count / max(1, int(finite.sum())):.2f} %, {outlier_spec})")
+    write_points(out, result, force=args.force)
     print(
-        f"denoised {int(finite.sum())} of {len(xyz)} points from {src} in {seconds:.1f} s; "
-        f"wrote {out}"
+        f"denoised {int((finite & ~is_outlier).sum())} of {len(xyz)} points from {src} in "
+        f"{seconds:.1f} s{note}; wrote {out}"
     )
     return 0
 
@@ -174,6 +211,13 @@ def _cmd_info(args) -> int:
         # Training range of the shipped weights: 0.5 % .. 2 % (Gaussian).
         print(f"noise:      about {100 * estimate_noise(xyz[finite]):.2f} % of the bounding "
               f"radius (Gaussian-equivalent estimate)")
+    if finite.sum() >= 2:
+        from ipfn_fast.outliers import DEFAULT_K, DEFAULT_STD_RATIO, remove_outliers
+
+        # Open3D's remove_statistical_outlier with its tutorial defaults.
+        out = int((~remove_outliers(xyz[finite])).sum())
+        print(f"outliers:   {100 * out / finite.sum():.2f} % statistical (k={DEFAULT_K}, std "
+              f"{DEFAULT_STD_RATIO:g}: {out} of {int(finite.sum())} finite points)")
     print("attributes:" + ("" if cloud.attributes else " none"))
     for name, values in cloud.attributes.items():
         shape = "" if values.ndim == 1 else f" x{values.shape[1:]}"
@@ -244,6 +288,10 @@ def _cmd_eval(args) -> int:
         raise CliError(str(err)) from None
     except ValueError as err:
         raise CliError(f"--methods: {err}") from None
+    if args.outliers_share is not None:
+        return _eval_outliers(args, meshes, resolutions, noise, methods, samplings)
+    if args.outliers is not None:
+        raise CliError("eval --outliers goes with --outliers-share")
     results = evaluate(
         meshes,
         resolutions,
@@ -259,6 +307,27 @@ def _cmd_eval(args) -> int:
     print(results.table())
     if args.out:
         print(f"wrote results.json, per_shape.csv, means.csv, table.txt to {args.out}")
+    return 0
+
+
+def _eval_outliers(args, meshes, resolutions, noise, methods, samplings) -> int:
+    """``eval --outliers-share``: see :mod:`ipfn_fast.outlier_eval`."""
+    from ipfn_fast.outlier_eval import evaluate_outliers, parse_shares
+
+    try:
+        shares = parse_shares(args.outliers_share)
+    except ValueError as err:
+        raise CliError(f"--outliers-share: {err}") from None
+    spec = _outlier_spec(args.outliers or "statistical")
+    results = evaluate_outliers(
+        meshes, resolutions, noise, methods, shares, spec, seed=args.seed,
+        samplings=samplings, min_triangle_area=args.min_triangle_area, out_dir=args.out,
+        log=None if args.quiet else (lambda line: print(line, file=sys.stderr)),
+    )
+    print(results.table())
+    if args.out:
+        print(f"wrote outliers_results.json, outliers_per_shape.csv, outliers_table.txt to "
+              f"{args.out}")
     return 0
 
 
@@ -284,9 +353,23 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--patch-size", type=int, default=1000, help="points per patch (default 1000)")
     d.add_argument("--seed-k", type=int, default=6, help="patch seeds factor (default 6)")
     d.add_argument("--device", default=None, help="torch device, e.g. cuda (default: auto)")
+    d.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
+                   help="network precision; auto = bfloat16 where the CPU/GPU computes it "
+                        "natively (AMX, AVX512-BF16, tensor cores), else float32")
     d.add_argument("--weights", default=None, help="model weights file (default: bundled)")
     d.add_argument("--force", action="store_true", help="overwrite an existing output file")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.add_argument("--outliers", default=None, metavar="SPEC",
+                   help="remove outliers before smoothing (they are never smoothed and never "
+                        "drag a patch): statistical[:K,STD] = Open3D's "
+                        "remove_statistical_outlier (default K=20, STD=2.0), or radius:R,MIN = "
+                        "keep points with at least MIN other points closer than R (file units)")
+    d.add_argument("--outliers-action", choices=("drop", "classify"), default=None,
+                   help="with --outliers: drop (default) writes only the kept points, every "
+                        "attribute filtered alike, so the output is NOT row-aligned with IN; "
+                        "classify keeps every row, outliers at their input coordinates, and "
+                        "marks them: ASPRS classification 7 (low noise) in LAS/LAZ, an "
+                        "'outlier' attribute (uint8 0/1) in other formats")
 
     i = sub.add_parser("info", help="describe a point-cloud file")
     i.add_argument("file")
@@ -308,6 +391,13 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--min-triangle-area", type=float, default=0.0,
                    help="P2M degenerate-triangle area (5e-3 reproduces PyTorch3D >= 0.7)")  # fmt: skip
     e.add_argument("--quiet", action="store_true", help="no per-shape lines on stderr")
+    e.add_argument("--outliers-share", default=None, metavar="SHARES",
+                   help="add uniform outliers in the bounding box on top of the noise, as "
+                        "comma-separated fractions of N (e.g. 0.01,0.05), and score each "
+                        "method with and without outlier removal first")
+    e.add_argument("--outliers", default=None, metavar="SPEC",
+                   help="with --outliers-share: the outlier filter (default statistical, "
+                        "i.e. statistical:20,2)")
 
     sub.add_parser("train", help="train or resume a model (ipfn-fast train --help)")
     return parser

@@ -21,10 +21,10 @@ __all__ = [
     "batched_knn",
     "build_patches",
     "farthest_point_sampling",
+    "feature_knn",
     "knn",
     "nearest",
     "patch_weights",
-    "select_k_smallest",
     "stitch",
 ]
 
@@ -313,26 +313,34 @@ def batched_knn(
     return _core.batched_knn(x, k, bool(exclude_self), _threads(num_threads))
 
 
-def select_k_smallest(
-    sq_dists: Any, k: int, exclude_diagonal: bool = True, num_threads: int = -1
-) -> np.ndarray:
-    """Column indices of the ``k`` smallest entries of every row of a batch of matrices.
+def feature_knn(features: Any, k: int, num_threads: int = -1) -> np.ndarray:
+    """kNN graph of every patch in feature space: the neighbourhoods of the EdgeConv layers.
 
-    The feature-space kNN graph of the EdgeConv layers: the network computes the
-    ``(B, N, N)`` squared distances with one batched matmul, and this selects the
-    neighbours in one pass (several times faster than ``torch.topk`` on a CPU).
+    One fused kernel: the scores ``|f_j|^2 - 2 f_i . f_j`` of a block of rows go into a
+    small buffer (never the ``(N, N)`` matrix) and the ``k`` smallest are selected there,
+    with AVX-512 or AVX2 where the CPU has them. Faster on a CPU than a batched matmul
+    followed by a selection (``torch.topk``, ``numpy.argpartition``).
 
     Args:
-        sq_dists: (B, N, M) real array, e.g. squared distances; finite.
-        k: entries per row, 1 <= k <= M (M - 1 with ``exclude_diagonal``).
-        exclude_diagonal: skip column i of row i (the point itself); needs N <= M.
+        features: (B, N, F) real array (numpy or CPU torch); copied to float32 only when it
+            is not already C-contiguous float32. Not checked for NaN: NaN distances rank
+            after every other (other non-finite features give unspecified neighbours).
+        k: neighbours per point, 1 <= k <= N - 1.
 
     Returns:
-        (B, N, k) int64 column indices sorted by (value, index).
+        (B, N, k) int64 indices local to each patch, nearest first by squared Euclidean
+        distance, ties to the lower index; the point itself is excluded by index (a
+        duplicate of it still counts). Ranked in float32 like a BLAS distance matrix: the
+        neighbour sets are the exact ones except between distances closer than float32
+        rounding. The same for every ``num_threads``.
     """
-    x = _float_array(sq_dists, "sq_dists", "(B, N, M)", 3, None)
-    if exclude_diagonal and x.shape[1] > x.shape[2]:
-        raise ValueError(f"exclude_diagonal needs N <= M, got sq_dists of shape {x.shape}")
-    avail = x.shape[2] - 1 if exclude_diagonal else x.shape[2]
-    k = _count(k, "k", max(avail, 0), "candidate columns")
-    return _core.select_k_smallest(x, k, bool(exclude_diagonal), _threads(num_threads))
+    x = _to_numpy(features, "features")
+    if x.dtype.kind not in "fiu":
+        raise ValueError(f"features must be a real numeric array, got dtype {x.dtype}")
+    if x.ndim != 3:
+        raise ValueError(f"features must have shape (B, N, F), got {x.shape}")
+    if x.size == 0:
+        raise ValueError(f"features must not be empty, got shape {x.shape}")
+    k = _count(k, "k", x.shape[1] - 1, "other points in a patch")
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    return _core.feature_knn(x, k, _threads(num_threads))

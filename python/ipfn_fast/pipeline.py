@@ -29,8 +29,11 @@ import torch
 
 from ipfn_fast import ops
 from ipfn_fast.geometry import Normalization, patch_scales, unit_sphere
+from ipfn_fast.interop import foreign_cloud
 from ipfn_fast.nn.fast import FastIterativePFN
 from ipfn_fast.nn.model import IterativePFN
+from ipfn_fast.nn.precision import PRECISIONS, resolve_precision
+from ipfn_fast.outliers import keep_mask
 
 __all__ = [
     "Normalization",
@@ -144,7 +147,8 @@ def default_batch_size(device: torch.device, patch_size: int) -> int:
 
 def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                    batch_size: int | None = None, device: torch.device | str = "cpu",
-                   progress: bool = False, cpu_workers: int | None = None) -> np.ndarray:
+                   progress: bool = False, cpu_workers: int | None = None,
+                   autocast_dtype: torch.dtype = torch.float32) -> np.ndarray:
     """Run the network on every patch; returns filtered members in unit-sphere coordinates.
 
     Each patch is translated so its seed is the origin, scaled to the model's
@@ -173,6 +177,8 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         device: where the network runs.
         progress: show a tqdm bar over patches.
         cpu_workers: CPU threads for the fused network (None: ``torch.get_num_threads()``).
+        autocast_dtype: for the plain module only (the fused network carries its own
+            precision, :meth:`FastIterativePFN.with_precision`): run it under autocast.
 
     Returns:
         ``(R, P, 3)`` float32 filtered patch members (seed added back).
@@ -206,16 +212,18 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         patches = torch.from_numpy(rel)
         with torch.inference_mode():
             if fast:
-                # The first graph comes from the Rust KD-tree on the host: on CUDA this
+                # The first (xyz) graph comes from the Rust core on the host: on CUDA this
                 # overlaps with the GPU still working on the previous batch.
                 first = torch.from_numpy(
-                    ops.batched_knn(patches.numpy(), k, num_threads=1 if threaded else -1))
+                    ops.feature_knn(patches.numpy(), k, num_threads=1 if threaded else -1))
                 if device.type == "cuda":
                     patches = patches.pin_memory().to(device, non_blocking=True)
                     first = first.pin_memory().to(device, non_blocking=True)
                 filtered = network(patches, first_index=first)
             else:
-                filtered = network(patches.to(device))
+                with torch.autocast(device.type, dtype=autocast_dtype,
+                                    enabled=autocast_dtype != torch.float32):
+                    filtered = network(patches.to(device)).float()
             if radius is not None:
                 filtered = filtered * torch.from_numpy(scales).to(device)[:, None, None]
             seeds_t = torch.from_numpy(seeds_xyz).to(device, non_blocking=True)
@@ -270,10 +278,13 @@ def _model_cache_key(path: Path) -> tuple[str, float]:
     return str(weights), weights.stat().st_mtime
 
 
-@functools.lru_cache(maxsize=4)
-def _load_fused(key: tuple[str, float]) -> FastIterativePFN:
+@functools.lru_cache(maxsize=8)
+def _load_fused(key: tuple[str, float], dtype: torch.dtype = torch.float32) -> FastIterativePFN:
+    """The fused network of a weights file (cached by path and mtime), in ``dtype``."""
     from ipfn_fast.weights import load_model
 
+    if dtype != torch.float32:
+        return _load_fused(key).with_precision(dtype)
     return FastIterativePFN.from_model(load_model(key[0]))
 
 
@@ -317,11 +328,13 @@ def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
 
 def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,
                   stitching: bool, weight_support: float, device: torch.device,
-                  batch_size: int | None, num_threads: int, progress: bool) -> np.ndarray:
+                  batch_size: int | None, num_threads: int, progress: bool,
+                  dtype: torch.dtype) -> np.ndarray:
     """One external iteration on unit-sphere points: ``(N, 3)`` float32 -> ``(N, 3)``."""
     plan = plan_patches(unit, patch_size, seed_k, num_threads)
     values = filter_patches(network, unit, plan, batch_size, device, progress,
-                            cpu_workers=num_threads if num_threads > 0 else None)
+                            cpu_workers=num_threads if num_threads > 0 else None,
+                            autocast_dtype=dtype)
     if stitching:
         weights = patch_weights_for(plan, weight_support, num_threads)
         return stitch_patches(plan, weights, values, unit.shape[0], num_threads)
@@ -334,7 +347,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             niters: int = 1, stitching: bool = True, device: str | torch.device | None = None,
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
-            fast: bool = True):
+            fast: bool = True, precision: str = "auto", outliers: Any = None,
+            return_mask: bool = False):
     """Denoise a point cloud with IterativePFN and generalized patch stitching.
 
     The cloud is normalised to the unit sphere (in float64), covered by
@@ -346,7 +360,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     coordinates in float64.
 
     Args:
-        points: ``(N, 3)`` numpy array or torch tensor, any real dtype, any units.
+        points: ``(N, 3)`` numpy array or torch tensor, any real dtype, any units; or an
+            ``open3d.geometry.PointCloud`` / ``trimesh.PointCloud`` (see
+            :mod:`ipfn_fast.interop`: colours are carried, Open3D normals are dropped).
         model: None (the shipped "default" weights), a shipped-weights name, a path to
             ``X.safetensors``, an :class:`IterativePFN` (never modified or moved; it is run
             as in eval mode, with its BatchNorm running statistics), or a
@@ -371,15 +387,33 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         weight_support: ``r_s / r``; 1/3 in the paper's text, 1.0 in the published code
             (the argmax can differ near patch borders).
         fast: run the fused inference network (exact algebra; False = the plain module).
+        precision: "float32"; "bfloat16" (the network's matmuls in bf16, on AMX /
+            AVX512-BF16 CPUs and tensor-core GPUs; its first layer, the kNN distances,
+            the residual updates, the normalisation and the output stay float32/float64);
+            "auto" = bfloat16 where the hardware computes it natively
+            (:func:`ipfn_fast.nn.precision.bf16_supported`), else float32.
+        outliers: None, or outlier removal before smoothing (so that outliers never drag a
+            patch): a spec (``"statistical"``, ``"statistical:K,STD"``, ``"radius:R,MIN"``,
+            R in the units of the points, or a dict of :func:`ipfn_fast.remove_outliers`
+            keywords), run once on the finite rows with Open3D's exact semantics, or an
+            ``(N,)`` bool mask, True = inlier. Outliers are left out of every iteration
+            and returned *unchanged* (row alignment is kept; drop them with the mask).
+        return_mask: also return the ``(N,)`` bool numpy mask of the rows that were smoothed
+            (finite and not an outlier).
 
     Returns:
-        Same type (numpy / torch, same device), dtype and shape as ``points``; with
-        ``stitching=True`` row i is filtered point i. The input is never modified.
+        Same type (numpy / torch, same device; Open3D / trimesh point cloud), dtype and
+        shape as ``points``; with ``stitching=True`` row i is filtered point i. Outliers and
+        non-finite rows keep their input coordinates. With ``return_mask=True`` a pair
+        ``(result, smoothed_mask)``. The input is never modified.
 
     Raises:
         ValueError: bad shapes or arguments, non-finite rows with ``nan_policy="raise"``,
             fewer than ``k + 1`` (finite) points, or all points identical.
     """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
+                         f"got {precision!r}")
     if nan_policy not in ("raise", "keep"):
         raise ValueError(f"nan_policy must be 'raise' or 'keep', got {nan_policy!r}")
     if isinstance(niters, bool) or not isinstance(niters, (int, np.integer)) or niters < 1:
@@ -391,7 +425,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         raise ValueError(f"weight_support must be a positive number, got {weight_support!r}")
     if batch_size is not None and (not isinstance(batch_size, (int, np.integer)) or batch_size < 1):
         raise ValueError(f"batch_size must be None or an integer >= 1, got {batch_size!r}")
-    pts64, kind, dtype = _as_numpy64(points)
+    if not isinstance(return_mask, bool):
+        raise ValueError(f"return_mask must be True or False, got {return_mask!r}")  # noqa: TRY004 - every bad argument is a ValueError
+    foreign = foreign_cloud(points)
+    pts64, kind, dtype = ((foreign.points, "foreign", None) if foreign is not None
+                          else _as_numpy64(points))
     if pts64.ndim != 2 or pts64.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts64.shape}")
     network = resolve_model(model, fast=fast)
@@ -404,7 +442,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     if num_bad and nan_policy == "raise":
         raise ValueError(f"points has {num_bad} rows with NaN or Inf; clean them or pass "
                          f"nan_policy='keep' to pass them through unfiltered")
-    work = pts64[finite] if num_bad else pts64
+    # Outliers go before smoothing so that they never drag a patch; like non-finite rows
+    # they come back unchanged.
+    keep = keep_mask(outliers, pts64, finite, num_threads)
+    work = pts64[keep] if num_bad or outliers is not None else pts64
     if work.shape[0] < k + 1:
         raise ValueError(f"points must have at least k + 1 = {k + 1} finite points for the "
                          f"model's {k}-neighbour graphs, got {work.shape[0]}")
@@ -416,17 +457,30 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     if network is model and any(t.device != device for t in tensors):
         network = copy.deepcopy(network)
     network = network.to(device)
+    net_dtype = resolve_precision(precision, device)
+    if isinstance(network, FastIterativePFN) and network.dtype != net_dtype:
+        if model is None or isinstance(model, (str, os.PathLike)):  # cached per precision
+            from ipfn_fast.weights import resolve_weights_path
+
+            network = _load_fused(_model_cache_key(resolve_weights_path(model)), net_dtype)
+            network = network.to(device)
+        else:
+            network = network.with_precision(net_dtype)
 
     for _ in range(int(niters)):
         unit, norm = normalize(work)
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,
-                                 num_threads=num_threads, progress=progress)
+                                 num_threads=num_threads, progress=progress, dtype=net_dtype)
         work = norm.restore(filtered)
 
     result = pts64.copy()
-    result[finite] = work
+    result[keep] = work
     if kind == "torch":
-        return torch.from_numpy(result).to(device=points.device, dtype=dtype)
-    return result.astype(dtype, copy=False)
+        out = torch.from_numpy(result).to(device=points.device, dtype=dtype)
+    elif kind == "foreign":
+        out = foreign.rebuild(result)
+    else:
+        out = result.astype(dtype, copy=False)
+    return (out, keep) if return_mask else out

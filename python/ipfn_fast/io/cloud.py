@@ -54,3 +54,14 @@ class PointCloud:
     def with_xyz(self, xyz: np.ndarray) -> PointCloud:
         """A copy with new (N, 3) coordinates and the same attributes and meta."""
         return PointCloud(np.asarray(xyz, dtype=np.float64), dict(self.attributes), dict(self.meta))
+
+    def select(self, rows: np.ndarray) -> PointCloud:
+        """A copy with only ``rows`` (an (N,) bool mask or integer indices): the coordinates
+        and every attribute are filtered together, so row j of each still describes the same
+        point. ``meta`` is kept; writers derive counts from the rows (an organized PCD is
+        written unorganized, a LAS header gets the new point count)."""
+        rows = np.asarray(rows)
+        if rows.dtype == np.bool_ and rows.shape != (len(self),):
+            raise ValueError(f"rows as a mask must have shape ({len(self)},), got {rows.shape}")
+        return PointCloud(self.xyz[rows], {k: np.asarray(v)[rows] for k, v in
+                                           self.attributes.items()}, dict(self.meta))

@@ -25,7 +25,6 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -42,34 +41,31 @@ GraphFn = Callable[[Tensor, int], Tensor]
 
 
 def fast_graph(features: Tensor, k: int) -> Tensor:
-    """kNN graph for inference, as a neighbour *set* (order unspecified: max aggregation
-    does not care). Same sets as :func:`~ipfn_fast.nn.layers.knn_graph` up to ties.
+    """kNN graph for inference. Same sets as :func:`~ipfn_fast.nn.layers.knn_graph` up to
+    float32 near-ties (it is the same kernel on the CPU).
 
-    On the CPU: xyz graphs from the Rust per-patch KD-tree, feature graphs from one fused
-    ``baddbmm`` score matrix and ``numpy.argpartition`` (introselect), which measured about
-    2.3x faster than ``torch.topk`` on ``(1000, 1000)`` rows. Elsewhere: :func:`knn_graph`.
+    On the CPU: the Rust core's fused ``feature_knn`` (distances and selection in one pass,
+    no ``N x N`` matrix; measured 2.6-10.7x faster than ``baddbmm`` + selection at
+    ``N = 1000``, ``benches/bench_graph.py``), on as many threads as the calling thread's
+    torch setting (one in :func:`ipfn_fast.pipeline.filter_patches`' workers). Elsewhere:
+    :func:`knn_graph`.
 
     Args:
-        features: ``(B, N, F)`` float tensor.
+        features: ``(B, N, F)`` float tensor (bf16 features are ranked in float32).
         k: neighbours per point (the point itself excluded), ``k < N``.
 
     Returns:
-        ``(B, N, k)`` int64 indices local to each patch.
+        ``(B, N, k)`` int64 indices local to each patch, nearest first.
     """
-    if features.device.type != "cpu" or features.dtype != torch.float32:
+    if features.device.type != "cpu":
         return knn_graph(features, k)
-    _, num_points, dim = features.shape
+    from ipfn_fast import _core
+
+    _, num_points, _ = features.shape
     if not 0 < k < num_points:
         raise ValueError(f"k must be in [1, {num_points - 1}] for patches of {num_points} points, got {k}")
-    if dim == 3:
-        from ipfn_fast import ops
-
-        return torch.from_numpy(ops.batched_knn(features.numpy(), k))
-    sq_norm = (features * features).sum(-1)
-    scores = torch.baddbmm(sq_norm.unsqueeze(1), features, features.transpose(1, 2), alpha=-2.0)
-    scores.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    nearest = np.argpartition(scores.numpy(), k - 1, axis=-1)[..., :k]
-    return torch.from_numpy(np.ascontiguousarray(nearest))
+    feats = features.detach().float().contiguous().numpy()
+    return torch.from_numpy(_core.feature_knn(feats, k, torch.get_num_threads()))
 
 
 def fold_batch_norm(linear_weight: Tensor, linear_bias: Tensor | None,
@@ -140,6 +136,7 @@ class FusedEdgeConv(nn.Module):
         self.register_buffer("edge_bias", edge_b.contiguous())
 
     def forward(self, x: Tensor, index: Tensor) -> Tensor:
+        x = x.to(self.point_weight_t.dtype)  # the layer's precision (float32 or bf16)
         batch, num_points, _ = x.shape
         k = index.shape[-1]
         width = self.out_channels
@@ -194,15 +191,19 @@ class FastIterationModule(nn.Module):
 
     def forward(self, x: Tensor, graph_fn: GraphFn = fast_graph,
                 first_index: Tensor | None = None) -> Tensor:
+        # In a reduced-precision copy (FastIterativePFN.with_precision) the first layer keeps
+        # float32 weights and sees float32 coordinates; every later layer and the decoder run
+        # in the copy's dtype. The displacement comes back in the dtype of x.
+        dtype = self.decoder[0].weight.dtype
         features = []
         h = x
         for layer, conv in enumerate(self.convs):
             index = first_index if layer == 0 and first_index is not None else graph_fn(h, conv.k)
-            h = conv(h, index)
+            h = conv(h, index).to(dtype)
             features.append(h)
         concat = torch.cat(features, dim=-1)
         embedding = self.last_conv(concat, graph_fn(features[-1], self.last_conv.k))
-        return self.decoder(embedding)
+        return self.decoder(embedding).to(x.dtype)
 
 
 class FastIterativePFN(nn.Module):
@@ -233,6 +234,25 @@ class FastIterativePFN(nn.Module):
         if isinstance(model, FastIterativePFN):
             return model
         return cls(model, chunk_bytes)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The precision of the layers after the first (see :meth:`with_precision`)."""
+        return self.iteration_modules[0].decoder[0].weight.dtype
+
+    def with_precision(self, dtype: torch.dtype) -> FastIterativePFN:
+        """A copy whose layers run in ``dtype`` (e.g. ``torch.bfloat16``), except what
+        decides the result most: the first EdgeConv of every module keeps float32 weights
+        and float32 coordinates, kNN distances are float32, and the residual updates
+        ``x + d`` and the output stay float32. ``self`` when it already is that dtype."""
+        if dtype == self.dtype:
+            return self
+        copy_ = copy.deepcopy(self)
+        for module in copy_.iteration_modules:
+            for conv in [*module.convs[1:], module.last_conv]:
+                conv.to(dtype)
+            module.decoder.to(dtype)
+        return copy_
 
     @torch.inference_mode()
     def forward(self, x: Tensor, return_all: bool = False,

@@ -31,17 +31,17 @@ def knn_graph(features: Tensor, k: int) -> Tensor:
     # mantissa bits, far too coarse to rank 1000 near-equal distances).
     with torch.no_grad(), torch.autocast(features.device.type, enabled=False):
         feats = features.detach().float()
+        if feats.device.type == "cpu":
+            # The Rust core's fused kernel: distances and selection in one pass, no N x N
+            # matrix, the (score, index) order of topk (ties to the lower index).
+            from ipfn_fast import _core
+
+            return torch.from_numpy(_core.feature_knn(feats.contiguous().numpy(), k,
+                                                      torch.get_num_threads()))
         sq_norm = (feats * feats).sum(-1)
         # |a_i - b_j|^2 = |a_i|^2 + (|b_j|^2 - 2 a_i.b_j): the first term is constant along a
         # row, so ranking by the second needs one fused baddbmm and no (N, N, F) tensor.
         scores = torch.baddbmm(sq_norm.unsqueeze(1), feats, feats.transpose(1, 2), alpha=-2.0)
-        if scores.device.type == "cpu" and scores.dtype == torch.float32:
-            # One-pass selection in the Rust core, ~3x faster than torch.topk on a CPU and
-            # the same (score, index) order. The matrix is made right here, so the public
-            # wrapper's validation (ops.select_k_smallest) is skipped.
-            from ipfn_fast import _core
-
-            return torch.from_numpy(_core.select_k_smallest(scores.contiguous().numpy(), k, True, -1))
         scores.diagonal(dim1=1, dim2=2).fill_(float("inf"))
         return scores.topk(k, dim=-1, largest=False, sorted=True).indices
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ipfn_fast.nn import IterativePFN, ModelConfig
+from ipfn_fast.nn.precision import bf16_supported, resolve_precision
 from ipfn_fast.train.checkpoint import (
     flatten_optimizer,
     read_checkpoint,
@@ -25,32 +26,6 @@ from ipfn_fast.train.data import RNG_TARGET, RNG_VAL, CloudBank, PatchSampler, r
 from ipfn_fast.train.loss import adaptive_loss
 
 __all__ = ["Trainer", "bf16_supported", "resolve_precision"]
-
-
-def bf16_supported(device: torch.device) -> bool:
-    """True where bf16 matmuls run natively: a CPU with AMX-BF16 or AVX512-BF16 (read from
-    /proc/cpuinfo; elsewhere oneDNN would emulate bf16, slower than float32), or a CUDA GPU
-    that reports bf16 support."""
-    if device.type == "cuda":
-        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
-    if device.type != "cpu":
-        return False
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return " amx_bf16" in flags or " avx512_bf16" in flags
-
-
-def resolve_precision(precision: str, device: torch.device) -> torch.dtype:
-    """"auto" / "float32" / "bfloat16" -> the autocast dtype (float32 = no autocast)."""
-    if precision == "float32":
-        return torch.float32
-    if precision == "bfloat16":
-        return torch.bfloat16
-    if precision == "auto":
-        return torch.bfloat16 if bf16_supported(device) else torch.float32
-    raise ValueError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")
 
 
 class Trainer:

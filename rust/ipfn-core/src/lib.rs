@@ -1,14 +1,17 @@
 //! Pure-Rust kernels of ipfn_fast (no pyo3): KD-tree kNN, farthest point sampling,
-//! Gaussian patch weights, argmax stitching and evaluation metrics.
+//! Gaussian patch weights, argmax stitching, evaluation metrics and outlier removal.
 //!
-//! Conventions: points are `[f32; 3]` in any units; squared distances are in those units
-//! squared; indices are into the caller's point array. Every kernel takes `num_threads`
-//! (-1 = all cores, 0 or 1 = serial) and gives the same result for every thread count.
+//! Conventions: points are `[f32; 3]` (`[f64; 3]` for metrics and outliers) in any units;
+//! squared distances are in those units squared; indices are into the caller's point array.
+//! Every kernel takes `num_threads` (-1 = all cores, 0 or 1 = serial) and gives the same
+//! result for every thread count.
 pub mod error;
+pub mod feature_knn;
 pub mod fps;
 pub mod kdtree;
 pub mod knn;
 pub mod metrics;
+pub mod outliers;
 pub mod pool;
 pub mod stitch;
 pub mod validate;

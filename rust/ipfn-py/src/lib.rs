@@ -6,13 +6,17 @@
 use pyo3::prelude::*;
 
 mod convert;
+mod graph;
 mod metrics;
 mod ops;
+mod outliers;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     ops::register(m)?;
+    graph::register(m)?;
     metrics::register(m)?;
+    outliers::register(m)?;
     Ok(())
 }

@@ -205,32 +205,11 @@ fn batched_knn<'py>(
     out.into_pyarray(py).reshape([shape.0, shape.1, k])
 }
 
-/// select_k_smallest(sq_dists (B, N, M) float32, k, exclude_diagonal=True, num_threads=-1)
-/// -> (B, N, k) int64
-#[pyfunction]
-#[pyo3(signature = (sq_dists, k, exclude_diagonal=true, num_threads=-1))]
-fn select_k_smallest<'py>(
-    py: Python<'py>,
-    sq_dists: PyReadonlyArray3<'_, f32>,
-    k: usize,
-    exclude_diagonal: bool,
-    num_threads: i64,
-) -> PyResult<Bound<'py, PyArray3<i64>>> {
-    let s = sq_dists.shape();
-    let shape = (s[0], s[1], s[2]);
-    let x = flat("sq_dists", &sq_dists)?;
-    let out = py
-        .detach(|| knn::select_k_smallest(x, shape, k, exclude_diagonal, num_threads))
-        .map_err(to_py)?;
-    out.into_pyarray(py).reshape([shape.0, shape.1, k])
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyKdTree>()?;
     m.add_function(wrap_pyfunction!(farthest_point_sampling, m)?)?;
     m.add_function(wrap_pyfunction!(patch_weights, m)?)?;
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
     m.add_function(wrap_pyfunction!(batched_knn, m)?)?;
-    m.add_function(wrap_pyfunction!(select_k_smallest, m)?)?;
     Ok(())
 }
