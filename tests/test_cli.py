@@ -329,3 +329,12 @@ def test_eval_sampling_patterns_noise_zero_and_the_harm_table(tmp_path, mesh_dir
     assert means["jet k=12"]["500 gaussian 0%"]["worse"] == 2
     assert cli.main([*args[:5], "--sampling", "blue"]) == 2
     assert "--sampling" in capsys.readouterr().err
+
+
+def test_guard_option_reaches_denoise(tmp_path, fake, organized_pcd):
+    out = tmp_path / "g.pcd"
+    assert cli.main(["denoise", str(organized_pcd), str(out), "--guard", "1.5",
+                     "--no-progress"]) == 0
+    assert fake.kwargs["guard"] == 1.5
+    assert cli.main(["denoise", str(organized_pcd), str(out), "--force", "--no-progress"]) == 0
+    assert "guard" not in fake.kwargs

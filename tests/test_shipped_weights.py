@@ -72,3 +72,20 @@ def test_bfloat16_matches_float32_quality(surface):
     with pytest.raises(ValueError, match="precision"):
         ipfn_fast.denoise(noisy, precision="fp16")
     assert torch.get_default_dtype() == torch.float32
+
+
+def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
+    """guard=c: no point moves farther than c x the estimated noise; on a very clean input
+    (0.1 %) that keeps the shipped weights from roughening it."""
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import estimate_noise
+
+    clean = surface[2]
+    noisy = add_noise(clean, "gaussian", 0.001, seed=13)
+    free = ipfn_fast.denoise(noisy, precision="float32")
+    guarded = ipfn_fast.denoise(noisy, precision="float32", guard=1.5)
+    limit = 1.5 * estimate_noise(noisy) * unit_sphere(noisy).scale
+    assert np.linalg.norm(guarded - noisy, axis=1).max() <= limit * (1 + 1e-9)
+    assert chamfer_distance(guarded, clean) < 0.5 * chamfer_distance(free, clean)
+    with pytest.raises(ValueError, match="guard"):
+        ipfn_fast.denoise(noisy, guard=0)

@@ -158,6 +158,7 @@ def _cmd_denoise(args) -> int:
                 device=device,
                 precision=args.precision,
                 progress=not args.no_progress,
+                **({} if args.guard is None else {"guard": args.guard}),
                 nan_policy="keep",
             ),
             dtype=np.float64,
@@ -353,6 +354,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--patch-size", type=int, default=1000, help="points per patch (default 1000)")
     d.add_argument("--seed-k", type=int, default=6, help="patch seeds factor (default 6)")
     d.add_argument("--device", default=None, help="torch device, e.g. cuda (default: auto)")
+    d.add_argument("--guard", type=float, default=None, metavar="C",
+                   help="move no point farther than C x the estimated noise (e.g. 1.5; for "
+                        "very clean scans)")
     d.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
                    help="network precision; auto = bfloat16 where the CPU/GPU computes it "
                         "natively (AMX, AVX512-BF16, tensor cores), else float32")

@@ -348,7 +348,7 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
             fast: bool = True, precision: str = "auto", outliers: Any = None,
-            return_mask: bool = False):
+            return_mask: bool = False, guard: float | None = None):
     """Denoise a point cloud with IterativePFN and generalized patch stitching.
 
     The cloud is normalised to the unit sphere (in float64), covered by
@@ -400,6 +400,13 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             and returned *unchanged* (row alignment is kept; drop them with the mask).
         return_mask: also return the ``(N,)`` bool numpy mask of the rows that were smoothed
             (finite and not an outlier).
+        guard: None, or c > 0: no point moves farther than ``c`` times the cloud's estimated
+            noise std (:func:`ipfn_fast.noise.estimate_noise`, measured once on the input)
+            in each external iteration. A safety net for very clean scans, not a cure: with
+            the v0.1 weights at 0.1 % noise, c = 1.5 cut the mean CD x 1e5 of the six
+            evaluation meshes from 7.8 to 5.5 (Poisson-disk) and from 13.0 to 2.0 (scan
+            lines), against 0.6 for the input itself (README, "Do no harm"). Costs one
+            noise estimate.
 
     Returns:
         Same type (numpy / torch, same device; Open3D / trimesh point cloud), dtype and
@@ -411,6 +418,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         ValueError: bad shapes or arguments, non-finite rows with ``nan_policy="raise"``,
             fewer than ``k + 1`` (finite) points, or all points identical.
     """
+    if guard is not None and not (isinstance(guard, (int, float, np.integer, np.floating))
+                                  and not isinstance(guard, bool) and math.isfinite(guard)
+                                  and guard > 0):
+        raise ValueError(f"guard must be None or a positive number, got {guard!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
                          f"got {precision!r}")
@@ -467,13 +478,23 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         else:
             network = network.with_precision(net_dtype)
 
+    max_move = None
+    if guard is not None:
+        from ipfn_fast.noise import estimate_noise
+
+        max_move = float(guard) * estimate_noise(work) * unit_sphere(work).scale
     for _ in range(int(niters)):
         unit, norm = normalize(work)
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,
                                  num_threads=num_threads, progress=progress, dtype=net_dtype)
-        work = norm.restore(filtered)
+        moved = norm.restore(filtered)
+        if max_move is not None:
+            step = moved - work
+            length = np.linalg.norm(step, axis=1, keepdims=True)
+            moved = work + step * np.minimum(1.0, max_move / np.maximum(length, 1e-300))
+        work = moved
 
     result = pts64.copy()
     result[keep] = work
