@@ -185,3 +185,21 @@ def test_core_rechecks_shapes():
         _core.nn_sq_dists(np.zeros((3, 2)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="outside"):
         _core.point_to_triangle_sq_dists(np.zeros((1, 3)), np.eye(3), np.array([[0, 1, 7]]))
+
+
+def test_one_coercion_for_torch_and_lists():
+    """metrics, noise and denoise coerce inputs with the one ops._to_numpy: torch tensors
+    (any float dtype), lists and numpy arrays give the same numbers."""
+    import torch
+    from ipfn_fast.noise import add_noise, estimate_noise
+
+    rng = np.random.default_rng(5)
+    a, b = rng.random((300, 3)), rng.random((200, 3))
+    expected = chamfer_distance(a, b)
+    assert chamfer_distance(torch.from_numpy(a), torch.from_numpy(b)) == expected
+    assert chamfer_distance(a.tolist(), b.tolist()) == expected
+    np.testing.assert_array_equal(add_noise(torch.from_numpy(a), scale=0.01, seed=1),
+                                  add_noise(a, scale=0.01, seed=1))
+    assert estimate_noise(torch.from_numpy(a)) == estimate_noise(a)
+    with pytest.raises(ValueError, match="gt must be a real numeric array"):
+        chamfer_distance(a, np.array([["x", "y", "z"]]))

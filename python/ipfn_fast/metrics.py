@@ -20,6 +20,7 @@ import numpy as np
 
 from ipfn_fast import _core
 from ipfn_fast.geometry import unit_sphere
+from ipfn_fast.ops import _to_numpy
 
 __all__ = [
     "PUBLISHED_MIN_TRIANGLE_AREA",
@@ -37,9 +38,10 @@ PUBLISHED_MIN_TRIANGLE_AREA = 5e-3
 
 def _as_points(name: str, points, allow_empty: bool = False) -> np.ndarray:
     """Coerces to a C-contiguous (N, 3) float64 array of finite values, or raises ValueError."""
-    if hasattr(points, "detach"):  # torch tensor, without importing torch
-        points = points.detach().cpu().numpy()
-    arr = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    arr = _to_numpy(points, name)
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"{name} must be a real numeric array; got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name} must be an (N, 3) array; got shape {arr.shape}")
     if not allow_empty and arr.shape[0] == 0:

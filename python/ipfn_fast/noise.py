@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ipfn_fast.geometry import unit_sphere
+from ipfn_fast.ops import _to_numpy
 
 __all__ = ["COV_MATRIX", "NOISE_KINDS", "add_noise", "estimate_noise", "parse_noise_spec"]
 
@@ -47,7 +48,7 @@ def add_noise(points, kind: str = "gaussian", scale: float = 0.01, seed: int = 0
     Returns:
         (N, 3) float64 noisy points, in the input units.
     """
-    arr = np.asarray(points, dtype=np.float64)
+    arr = np.asarray(_to_numpy(points, "points"), dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] == 0:
         raise ValueError(f"points must be a non-empty (N, 3) array; got shape {arr.shape}")
     if not np.isfinite(arr).all():
@@ -165,7 +166,7 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     Raises:
         ValueError: bad shape, non-finite rows, fewer than 7 points, bad arguments.
     """
-    arr = np.asarray(points, dtype=np.float64)
+    arr = np.asarray(_to_numpy(points, "points"), dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"points must be an (N, 3) array; got shape {arr.shape}")
     if arr.shape[0] < 7:

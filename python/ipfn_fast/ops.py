@@ -30,6 +30,10 @@ __all__ = [
 
 
 def _to_numpy(x: Any, name: str) -> np.ndarray:
+    """The library's one array coercion: numpy arrays, CPU or GPU torch tensors (without
+    importing torch), lists -> a numpy array (no copy when none is needed). Every public
+    entry point (the kernels here, ``metrics``, ``noise``, ``denoise``) goes through it and
+    then checks the shape and values it needs; errors name the argument."""
     if type(x).__module__.startswith("torch"):
         if getattr(x, "is_complex", lambda: False)():
             raise ValueError(f"{name} must be a real array, got a complex tensor")

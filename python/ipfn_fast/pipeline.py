@@ -311,18 +311,14 @@ def resolve_model(model: Any = None, fast: bool = True) -> torch.nn.Module:
 
 
 def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
-    """Input -> (float64 copy, kind, dtype) where kind is "numpy" or "torch"."""
-    if isinstance(points, torch.Tensor):
-        if points.is_complex() or not (points.is_floating_point() or points.dtype in
-                                       (torch.int16, torch.int32, torch.int64, torch.uint8)):
-            raise ValueError(f"points must be a real tensor, got dtype {points.dtype}")
-        return points.detach().to("cpu", torch.float64).numpy(), "torch", points.dtype
-    try:
-        arr = np.asarray(points)
-    except Exception as exc:
-        raise ValueError(f"points must be an array, got {type(points).__name__}") from exc
+    """Input -> (float64 copy, kind, dtype) where kind is "numpy" or "torch" (the output is
+    given back as the input's type and dtype); the conversion is :func:`ops._to_numpy`."""
+    is_torch = isinstance(points, torch.Tensor)
+    arr = ops._to_numpy(points, "points")
     if arr.dtype.kind not in "fiu":
         raise ValueError(f"points must be a real numeric array, got dtype {arr.dtype}")
+    if is_torch:
+        return arr.astype(np.float64, copy=True), "torch", points.dtype
     return arr.astype(np.float64, copy=True), "numpy", arr.dtype
 
 
