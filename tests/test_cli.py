@@ -24,21 +24,6 @@ def mesh_dir(tmp_path_factory):
     return folder
 
 
-def fake_denoise(points, **kwargs):
-    """Stand-in filter: pulls finite points 10 % towards their centroid, keeps NaN rows."""
-    fake_denoise.kwargs = kwargs
-    pts = np.array(points, dtype=np.float64)
-    ok = np.isfinite(pts).all(1)
-    pts[ok] = pts[ok] + 0.1 * (pts[ok].mean(0) - pts[ok])
-    return pts
-
-
-@pytest.fixture
-def fake(monkeypatch):
-    monkeypatch.setattr(cli, "denoise", fake_denoise)
-    return fake_denoise
-
-
 @pytest.fixture
 def organized_pcd(tmp_path):
     rng = np.random.default_rng(0)
@@ -60,10 +45,8 @@ def test_denoise_keeps_nan_rows_and_attributes(tmp_path, fake, organized_pcd, ca
     src, res = read_points(organized_pcd), read_points(out)
     nan = ~np.isfinite(src.xyz).all(1)
     assert nan.sum() == 2 and np.isnan(res.xyz[nan]).all()
-    kwargs = fake.kwargs
     # The fake filter's result, row for row (finite rows only, NaN rows untouched).
-    np.testing.assert_allclose(res.xyz[~nan], fake_denoise(src.xyz)[~nan], rtol=1e-6)
-    fake.kwargs = kwargs
+    np.testing.assert_allclose(res.xyz[~nan], fake.expected(src.xyz)[~nan], rtol=1e-6)
     np.testing.assert_array_equal(res.attributes["rgb"], src.attributes["rgb"])
     assert (res.meta["width"], res.meta["height"]) == (6, 5)
     assert fake.kwargs["nan_policy"] == "keep" and fake.kwargs["niters"] == 2

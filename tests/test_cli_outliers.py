@@ -10,21 +10,6 @@ from ipfn_fast.io import PointCloud, read_points, write_points
 from ipfn_fast.outliers import ASPRS_LOW_NOISE, remove_outliers
 
 
-def fake_denoise(points, **kwargs):
-    """Stand-in filter: pulls finite points 10 % towards their centroid, keeps NaN rows."""
-    fake_denoise.seen = np.array(points, dtype=np.float64)
-    pts = fake_denoise.seen.copy()
-    ok = np.isfinite(pts).all(1)
-    pts[ok] = pts[ok] + 0.1 * (pts[ok].mean(0) - pts[ok])
-    return pts
-
-
-@pytest.fixture
-def fake(monkeypatch):
-    monkeypatch.setattr(cli, "denoise", fake_denoise)
-    return fake_denoise
-
-
 def scan(n: int = 600, seed: int = 0) -> np.ndarray:
     """A noisy sheet (in metres, georeferenced) with 3 % far outliers at the end."""
     rng = np.random.default_rng(seed)
@@ -52,7 +37,7 @@ def test_drop_filters_every_attribute_alike(tmp_path, fake, capsys):
     np.testing.assert_array_equal(fake.seen, read_points(src).xyz[keep])
     np.testing.assert_array_equal(res.attributes["col3"], row_id[keep])
     np.testing.assert_array_equal(res.attributes["col4"], 2 * row_id[keep])
-    np.testing.assert_allclose(res.xyz, fake_denoise(read_points(src).xyz[keep]), rtol=0,
+    np.testing.assert_allclose(res.xyz, fake.expected(read_points(src).xyz[keep]), rtol=0,
                                atol=1e-9)
     text = capsys.readouterr().out
     assert f"dropped {(~keep).sum()} outliers" in text and "statistical:20,2" in text
@@ -73,7 +58,7 @@ def test_classify_adds_an_outlier_attribute_and_keeps_outliers_in_place(tmp_path
     assert flag.dtype == np.uint8
     np.testing.assert_array_equal(flag, (~keep).astype(np.uint8))
     np.testing.assert_array_equal(res.xyz[~keep], inp.xyz[~keep])  # untouched
-    np.testing.assert_allclose(res.xyz[keep], fake_denoise(inp.xyz[keep]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.xyz[keep], fake.expected(inp.xyz[keep]), rtol=0, atol=1e-9)
     np.testing.assert_array_equal(res.attributes["intensity"], inp.attributes["intensity"])
 
 

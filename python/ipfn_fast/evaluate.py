@@ -161,7 +161,7 @@ def format_cell(cell: dict) -> str:
     return text
 
 
-def _stable_seed(*parts) -> list[int]:
+def stable_seed(*parts) -> list[int]:
     # Seeds from names, not list positions: adding a shape never changes another's clouds.
     return [zlib.crc32(str(p).encode()) if not isinstance(p, int) else p for p in parts]
 
@@ -197,7 +197,7 @@ def _means(records: list[EvalRecord], methods: list[str], settings: list[str]):
     return means
 
 
-def _markdown(header: list[str], body: list[list[str]]) -> list[str]:
+def markdown_table(header: list[str], body: list[list[str]]) -> list[str]:
     """Lines of a Markdown table with padded columns."""
     widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
 
@@ -227,7 +227,7 @@ def format_table(results: EvalResults) -> str:
         cells.append(f"{np.mean(secs):.2f}" if secs else "-")
         body.append(cells)
     text = ["CD / P2M x 1e5 (squared distances, unit sphere), mean over shapes",
-            *_markdown(["method", *results.settings, "s/shape"], body)]
+            *markdown_table(["method", *results.settings, "s/shape"], body)]
     if "noisy" in results.means:
         harm = []
         for m in rows:
@@ -239,7 +239,7 @@ def format_table(results: EvalResults) -> str:
                               for c in cells)])
         title = ("shapes with a higher CD than their input / shapes, mean displacement "
                  "(% of the unit-sphere radius)")
-        text += ["", title, *_markdown(["method", *results.settings], harm)]
+        text += ["", title, *markdown_table(["method", *results.settings], harm)]
     return "\n".join(text)
 
 
@@ -308,6 +308,64 @@ def _figure(path: Path, title: str, clouds: dict[str, np.ndarray], vertices, fac
     plt.close(fig)
 
 
+def parse_noise_specs(noise_specs: Sequence) -> list[tuple[str, float]]:
+    """``"kind:scale"`` strings or ``(kind, scale)`` pairs -> ``[(kind, scale)]``."""
+    specs = [parse_noise_spec(s) if isinstance(s, str) else (str(s[0]), float(s[1]))
+             for s in noise_specs]  # fmt: skip
+    if not specs:
+        raise ValueError("noise_specs must hold at least one 'kind:scale' setting")
+    return specs
+
+
+@dataclass
+class EvalCloud:
+    """One clean / noisy pair of the protocol, and where it comes from.
+
+    ``noise_seed`` seeds the noise; derived streams (e.g. added outliers) extend it.
+    """
+
+    shape: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    resolution: int
+    sampling: str
+    kind: str
+    scale: float
+    clean: np.ndarray  # (N, 3) float64
+    noisy: np.ndarray  # (N, 3) float64
+    radius: float  # unit-sphere radius of ``clean``
+    noise_seed: list[int]
+
+    @property
+    def label(self) -> str:
+        return setting_label(self.resolution, self.kind, self.scale, self.sampling)
+
+
+def evaluation_clouds(meshes: Sequence, resolutions: Sequence[int],
+                      specs: Sequence[tuple[str, float]], samplings: Sequence[str] = ("poisson",),
+                      seed: int = 0):
+    """The protocol's clouds, one :class:`EvalCloud` per (mesh, resolution, sampling, noise).
+
+    Every cloud depends only on (seed, shape name, resolution, sampling, noise), so every
+    evaluation that uses this sees the same clouds; the Poisson-disk seed is the one of
+    earlier versions (the paper-protocol tables stay the same).
+    """
+    for mesh_path in meshes:
+        shape = Path(mesh_path).stem
+        vertices, faces = load_mesh(mesh_path)
+        for res, sampling in itertools.product([int(r) for r in resolutions], samplings):
+            seed_parts = (seed, shape, res) if sampling == "poisson" else (seed, shape, res,
+                                                                           sampling)
+            clean = sample_surface(vertices, faces, res, sampling,
+                                   seed=stable_seed(*seed_parts))
+            radius = unit_sphere(clean).scale
+            for kind, scale in specs:
+                noise_seed = stable_seed(*seed_parts, kind, repr(scale))
+                noisy = add_noise(clean, kind, scale, seed=noise_seed)
+                yield EvalCloud(shape, vertices, faces, res, sampling, kind, scale, clean,
+                                noisy, radius, noise_seed)
+
+
 def evaluate(
     meshes: Sequence,
     resolutions: Sequence[int] = (10000, 50000),
@@ -346,10 +404,7 @@ def evaluate(
     resolutions = [int(r) for r in resolutions]
     if not resolutions or min(resolutions) < 1:
         raise ValueError(f"resolutions must be positive point counts; got {resolutions}")
-    specs = [parse_noise_spec(s) if isinstance(s, str) else (str(s[0]), float(s[1]))
-             for s in noise_specs]  # fmt: skip
-    if not specs:
-        raise ValueError("noise_specs must hold at least one 'kind:scale' setting")
+    specs = parse_noise_specs(noise_specs)
     samplings = list(samplings)
     unknown = [s for s in samplings if s not in SAMPLINGS]
     if not samplings or unknown:
@@ -360,50 +415,38 @@ def evaluate(
         figures.mkdir(parents=True, exist_ok=True)
     records: list[EvalRecord] = []
     settings: list[str] = []
-    for mesh_path in meshes:
-        shape = Path(mesh_path).stem
-        vertices, faces = load_mesh(mesh_path)
-        for res, sampling in itertools.product(resolutions, samplings):
-            # The Poisson-disk seed is the one of earlier versions: the paper-protocol clouds
-            # (and so the tables) stay the same.
-            seed_parts = (seed, shape, res) if sampling == "poisson" else (seed, shape, res,
-                                                                           sampling)
-            clean = sample_surface(vertices, faces, res, sampling,
-                                   seed=_stable_seed(*seed_parts))
-            radius = unit_sphere(clean).scale
-            for kind, scale in specs:
-                label = setting_label(res, kind, scale, sampling)
-                if label not in settings:
-                    settings.append(label)
-                noisy = add_noise(clean, kind, scale, seed=_stable_seed(*seed_parts, kind,
-                                                                         repr(scale)))  # fmt: skip
-                outputs: dict[str, np.ndarray] = {}
-                for name, method in methods.items():
-                    start = time.perf_counter()
-                    filtered = np.asarray(method(noisy.copy()), dtype=np.float64)
-                    seconds = time.perf_counter() - start
-                    if filtered.shape != noisy.shape:
-                        raise ValueError(
-                            f"method {name!r} returned shape {filtered.shape}; "
-                            f"expected {noisy.shape}"
-                        )
-                    moved = float(np.linalg.norm(filtered - noisy, axis=1).mean()) / radius
-                    rec = EvalRecord(
-                        shape=shape, resolution=res, noise=kind, scale=scale, setting=label,
-                        method=name, cd=chamfer_distance(filtered, clean),
-                        p2m=point_to_mesh_distance(filtered, vertices, faces, min_triangle_area),
-                        seconds=seconds, sampling=sampling, displacement=moved,
-                    )  # fmt: skip
-                    records.append(rec)
-                    outputs[name] = filtered
-                    if log is not None:
-                        log(f"{shape:>20s}  {label:<22s} {name:<14s} "
-                            f"CD {rec.cd * TABLE_SCALE:8.2f}  P2M {rec.p2m * TABLE_SCALE:8.2f}"
-                            f"  {seconds:7.2f} s")  # fmt: skip
-                if figures is not None:
-                    clouds = {"noisy": noisy, **{k: v for k, v in outputs.items() if k != "noisy"}}
-                    fname = f"{shape}_{label.replace(' ', '_').replace('%', 'pct')}.png"
-                    _figure(figures / fname, f"{shape}  {label}", clouds, vertices, faces)
+    for cloud in evaluation_clouds(meshes, resolutions, specs, samplings, seed):
+        shape, vertices, faces = cloud.shape, cloud.vertices, cloud.faces
+        clean, noisy, label = cloud.clean, cloud.noisy, cloud.label
+        if label not in settings:
+            settings.append(label)
+        outputs: dict[str, np.ndarray] = {}
+        for name, method in methods.items():
+            start = time.perf_counter()
+            filtered = np.asarray(method(noisy.copy()), dtype=np.float64)
+            seconds = time.perf_counter() - start
+            if filtered.shape != noisy.shape:
+                raise ValueError(
+                    f"method {name!r} returned shape {filtered.shape}; "
+                    f"expected {noisy.shape}"
+                )
+            moved = float(np.linalg.norm(filtered - noisy, axis=1).mean()) / cloud.radius
+            rec = EvalRecord(
+                shape=shape, resolution=cloud.resolution, noise=cloud.kind, scale=cloud.scale,
+                setting=label,                method=name, cd=chamfer_distance(filtered, clean),
+                p2m=point_to_mesh_distance(filtered, vertices, faces, min_triangle_area),
+                seconds=seconds, sampling=cloud.sampling, displacement=moved,
+            )  # fmt: skip
+            records.append(rec)
+            outputs[name] = filtered
+            if log is not None:
+                log(f"{shape:>20s}  {label:<22s} {name:<14s} "
+                    f"CD {rec.cd * TABLE_SCALE:8.2f}  P2M {rec.p2m * TABLE_SCALE:8.2f}"
+                    f"  {seconds:7.2f} s")  # fmt: skip
+        if figures is not None:
+            clouds = {"noisy": noisy, **{k: v for k, v in outputs.items() if k != "noisy"}}
+            fname = f"{shape}_{label.replace(' ', '_').replace('%', 'pct')}.png"
+            _figure(figures / fname, f"{shape}  {label}", clouds, vertices, faces)
     names = list(methods)
     results = EvalResults(records, settings, names, _means(records, names, settings))
     if out_dir is not None:

@@ -21,7 +21,6 @@ noise, metrics, methods) so that the clouds are the same as the main evaluation'
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -31,12 +30,17 @@ from pathlib import Path
 import numpy as np
 
 from ipfn_fast import ops
-from ipfn_fast.evaluate import TABLE_SCALE, Method, _markdown, _stable_seed, setting_label
-from ipfn_fast.geometry import unit_sphere
+from ipfn_fast.evaluate import (
+    TABLE_SCALE,
+    Method,
+    evaluation_clouds,
+    markdown_table,
+    parse_noise_specs,
+    stable_seed,
+)
 from ipfn_fast.metrics import chamfer_distance, point_to_mesh_distance
-from ipfn_fast.noise import add_noise, parse_noise_spec
 from ipfn_fast.outliers import OutlierSpec, add_outliers, parse_outlier_spec, remove_outliers
-from ipfn_fast.sampling import SAMPLINGS, load_mesh, sample_surface
+from ipfn_fast.sampling import SAMPLINGS
 
 __all__ = ["OutlierEvalRecord", "OutlierEvalResults", "evaluate_outliers", "parse_shares"]
 
@@ -95,7 +99,7 @@ class OutlierEvalResults:
             secs = np.mean([self.mean(m, s, "seconds") for s in self.settings])
             body.append([m, *cells, f"{secs:.2f}"])
         text = ["CD / P2M x 1e5 (squared distances, unit sphere), mean over shapes",
-                *_markdown(["method", *self.settings, "s/shape"], body)]
+                *markdown_table(["method", *self.settings, "s/shape"], body)]
         shapes = list(dict.fromkeys(r.shape for r in self.records))
         first = self.methods[0]
         rows = []
@@ -114,7 +118,7 @@ class OutlierEvalResults:
         title = (f"{self.filter}: injected outliers found (of those > 3 sigma off the "
                  "surface) / true points removed")
         text += ["", title,
-                 *_markdown(["shape", *self.settings], rows)]
+                 *markdown_table(["shape", *self.settings], rows)]
         return "\n".join(text)
 
 
@@ -170,8 +174,7 @@ def evaluate_outliers(
     """
     spec = parse_outlier_spec(outlier_filter)
     fname = spec.method
-    specs = [parse_noise_spec(s) if isinstance(s, str) else (str(s[0]), float(s[1]))
-             for s in noise_specs]
+    specs = parse_noise_specs(noise_specs)
     shares = [float(s) for s in shares]
     if not meshes or not specs or not shares or not methods:
         raise ValueError("meshes, noise_specs, shares and methods must not be empty")
@@ -198,60 +201,48 @@ def evaluate_outliers(
             log(f"{shape:>20s}  {label:<34s} {name:<26s} CD {rec.cd * TABLE_SCALE:9.2f}  "
                 f"P2M {rec.p2m * TABLE_SCALE:9.2f}  {seconds:6.2f} s")
 
-    for mesh_path in meshes:
-        shape = Path(mesh_path).stem
-        vertices, faces = load_mesh(mesh_path)
-        for res, sampling in itertools.product([int(r) for r in resolutions], samplings):
-            # The seeds of ipfn_fast.evaluate.evaluate: the same clean and noisy clouds.
-            seed_parts = (seed, shape, res) if sampling == "poisson" else (seed, shape, res,
-                                                                           sampling)
-            clean = sample_surface(vertices, faces, res, sampling,
-                                   seed=_stable_seed(*seed_parts))
-            radius = unit_sphere(clean).scale
-            for kind, scale in specs:
-                noise_seed = _stable_seed(*seed_parts, kind, repr(scale))
-                noisy = add_noise(clean, kind, scale, seed=noise_seed)
-                base = setting_label(res, kind, scale, sampling)
-                reference_done = False
-                for share in shares:
-                    label = f"{base} +{share * 100:g}% outliers"
-                    if label not in settings:
-                        settings.append(label)
-                    cloud, is_out = add_outliers(noisy, share,
-                                                 seed=_stable_seed(*noise_seed, "outliers",
-                                                                   repr(share)))
-                    keep = remove_outliers(cloud, **spec.kwargs())
-                    found = float((~keep & is_out).sum() / max(1, is_out.sum()))
-                    lost = float((~keep & ~is_out).sum() / max(1, (~is_out).sum()))
-                    _, gap = ops.nearest(clean, cloud[is_out]) if is_out.any() else (0, [])
-                    far_out = np.flatnonzero(is_out)[np.sqrt(gap) > 3 * scale * radius]
-                    far = float((~keep[far_out]).mean()) if len(far_out) else float("nan")
-                    for name, fn in methods.items():
-                        score(shape, label, name, fn, cloud, clean, vertices, faces, found, lost,
-                              far)
-                        filtered_name = f"{fname} only" if name == "noisy" else f"{fname}+{name}"
-                        score(shape, label, filtered_name, fn, cloud[keep], clean, vertices,
+    for c in evaluation_clouds(meshes, resolutions, specs, samplings, seed):
+        shape, vertices, faces, clean, noisy = c.shape, c.vertices, c.faces, c.clean, c.noisy
+        reference_done = False
+        for share in shares:
+            label = f"{c.label} +{share * 100:g}% outliers"
+            if label not in settings:
+                settings.append(label)
+            cloud, is_out = add_outliers(noisy, share,
+                                         seed=stable_seed(*c.noise_seed, "outliers",
+                                                           repr(share)))
+            keep = remove_outliers(cloud, **spec.kwargs())
+            found = float((~keep & is_out).sum() / max(1, is_out.sum()))
+            lost = float((~keep & ~is_out).sum() / max(1, (~is_out).sum()))
+            _, gap = ops.nearest(clean, cloud[is_out]) if is_out.any() else (0, [])
+            far_out = np.flatnonzero(is_out)[np.sqrt(gap) > 3 * c.scale * c.radius]
+            far = float((~keep[far_out]).mean()) if len(far_out) else float("nan")
+            for name, fn in methods.items():
+                score(shape, label, name, fn, cloud, clean, vertices, faces, found, lost,
+                      far)
+                filtered_name = f"{fname} only" if name == "noisy" else f"{fname}+{name}"
+                score(shape, label, filtered_name, fn, cloud[keep], clean, vertices,
+                      faces, found, lost, far)
+            if reference:
+                # Outlier-free input: the best a filter could hope for. Shared by the
+                # shares of one noise setting, so it is scored once and recorded for
+                # each label.
+                for name, fn in methods.items():
+                    if name == "noisy":
+                        continue
+                    ref_name = f"{name} without outliers"
+                    if not reference_done:
+                        score(shape, label, ref_name, fn, noisy, clean, vertices,
                               faces, found, lost, far)
-                    if reference:
-                        # Outlier-free input: the best a filter could hope for. Shared by the
-                        # shares of one noise setting, so it is scored once and recorded for
-                        # each label.
-                        for name, fn in methods.items():
-                            if name == "noisy":
-                                continue
-                            ref_name = f"{name} without outliers"
-                            if not reference_done:
-                                score(shape, label, ref_name, fn, noisy, clean, vertices,
-                                      faces, found, lost, far)
-                            else:
-                                prev = next(r for r in reversed(records)
-                                            if r.shape == shape and r.method == ref_name)
-                                records.append(OutlierEvalRecord(**{**asdict(prev),
-                                                                    "setting": label,
-                                                                    "found": found,
-                                                                    "lost": lost,
-                                                                    "found_far": far}))
-                        reference_done = True
+                    else:
+                        prev = next(r for r in reversed(records)
+                                    if r.shape == shape and r.method == ref_name)
+                        records.append(OutlierEvalRecord(**{**asdict(prev),
+                                                            "setting": label,
+                                                            "found": found,
+                                                            "lost": lost,
+                                                            "found_far": far}))
+                reference_done = True
     results = OutlierEvalResults(records, settings, names, str(spec))
     if out_dir is not None:
         config = {"meshes": [str(m) for m in meshes], "resolutions": list(resolutions),

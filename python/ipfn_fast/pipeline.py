@@ -38,6 +38,7 @@ from ipfn_fast.outliers import keep_mask
 __all__ = [
     "Normalization",
     "PatchPlan",
+    "cap_displacement",
     "default_batch_size",
     "denoise",
     "filter_patches",
@@ -322,6 +323,14 @@ def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
     return arr.astype(np.float64, copy=True), "numpy", arr.dtype
 
 
+def cap_displacement(before: np.ndarray, after: np.ndarray, max_move: float) -> np.ndarray:
+    """``after`` with every point's move from ``before`` shortened to at most ``max_move``
+    (same units), direction kept: the ``guard`` of :func:`denoise`. ``(N, 3)`` in and out."""
+    step = after - before
+    length = np.linalg.norm(step, axis=1, keepdims=True)
+    return before + step * np.minimum(1.0, max_move / np.maximum(length, 1e-300))
+
+
 def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,
                   stitching: bool, weight_support: float, device: torch.device,
                   batch_size: int | None, num_threads: int, progress: bool,
@@ -486,11 +495,7 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                                  device=device, batch_size=batch_size,
                                  num_threads=num_threads, progress=progress, dtype=net_dtype)
         moved = norm.restore(filtered)
-        if max_move is not None:
-            step = moved - work
-            length = np.linalg.norm(step, axis=1, keepdims=True)
-            moved = work + step * np.minimum(1.0, max_move / np.maximum(length, 1e-300))
-        work = moved
+        work = moved if max_move is None else cap_displacement(work, moved, max_move)
 
     result = pts64.copy()
     result[keep] = work

@@ -23,11 +23,11 @@ pub fn flat<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     arr.as_slice().map_err(|_| not_c())
 }
 
-/// Borrow an `(N, 3)` C-contiguous float32 array as points.
-pub fn points3<'a>(
+/// Borrow an `(N, 3)` C-contiguous array (float32 or float64) as points.
+pub fn points3<'a, T: numpy::Element>(
     name: &str,
-    arr: &'a PyReadonlyArray<'_, f32, numpy::Ix2>,
-) -> PyResult<&'a [[f32; 3]]> {
+    arr: &'a PyReadonlyArray<'_, T, numpy::Ix2>,
+) -> PyResult<&'a [[T; 3]]> {
     let shape = arr.shape();
     if shape[1] != 3 {
         return Err(PyValueError::new_err(format!(

@@ -3,25 +3,10 @@
 //! Python (`ipfn_fast.outliers`) coerces points to C-contiguous float64 and checks the
 //! parameters; here the shape is checked again and the GIL is released around the kernel.
 use ipfn_core::outliers;
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
-use pyo3::exceptions::PyValueError;
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
-use crate::convert::{flat, to_py};
-
-/// Borrow an `(N, 3)` C-contiguous float64 array as points.
-fn points64<'a>(name: &str, arr: &'a PyReadonlyArray2<'_, f64>) -> PyResult<&'a [[f64; 3]]> {
-    let shape = arr.shape();
-    if shape[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "{name} must have shape (N, 3), got ({}, {})",
-            shape[0], shape[1]
-        )));
-    }
-    let (chunks, rest) = flat(name, arr)?.as_chunks::<3>();
-    debug_assert!(rest.is_empty());
-    Ok(chunks)
-}
+use crate::convert::{points3, to_py};
 
 type Keep<'py> = Bound<'py, PyArray1<bool>>;
 
@@ -36,7 +21,7 @@ fn statistical_outliers<'py>(
     std_ratio: f64,
     num_threads: i64,
 ) -> PyResult<(Keep<'py>, Bound<'py, PyArray1<f64>>, f64)> {
-    let pts = points64("points", &points)?;
+    let pts = points3("points", &points)?;
     let res = py
         .detach(|| outliers::statistical_outliers(pts, k, std_ratio, num_threads))
         .map_err(to_py)?;
@@ -57,7 +42,7 @@ fn radius_outliers<'py>(
     min_points: usize,
     num_threads: i64,
 ) -> PyResult<Keep<'py>> {
-    let pts = points64("points", &points)?;
+    let pts = points3("points", &points)?;
     let keep = py
         .detach(|| outliers::radius_outliers(pts, radius, min_points, num_threads))
         .map_err(to_py)?;
