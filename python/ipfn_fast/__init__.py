@@ -10,6 +10,7 @@ Modules:
     ops: validated wrappers of the Rust kernels (KD-tree, kNN, FPS, weights, stitching).
     geometry: the unit-sphere normalisation and the patch scales.
     pipeline: the denoising steps and :func:`denoise`.
+    tiling: files of any size, tiled with halos, on one machine or Dask (:func:`denoise_file`).
     nn: the network (IterativePFN, the fused inference network).
     weights: shipped weights, ``load_model`` / ``save_model``.
     train: training with the adaptive-target loss.
@@ -32,12 +33,13 @@ __version__ = _core.__version__
 
 _SUBMODULES = (
     "cli", "evaluate", "geometry", "interop", "io", "metrics", "nn", "noise", "ops",
-    "outlier_eval", "outliers", "pipeline", "sampling", "train", "weights",
+    "outlier_eval", "outliers", "pipeline", "sampling", "tiling", "train", "weights",
 )
 
 # Public names -> the module that defines them (imported on first access).
 _EXPORTS = {
     "denoise": "ipfn_fast.pipeline",
+    "denoise_file": "ipfn_fast.tiling",
     "IterativePFN": "ipfn_fast.nn.model",
     "ModelConfig": "ipfn_fast.nn.model",
     "load_model": "ipfn_fast.weights",
@@ -55,10 +57,10 @@ _EXPORTS = {
 
 __all__ = [
     "IterativePFN", "KDTree", "ModelConfig", "__version__", "batched_knn", "build_patches",
-    "cli", "denoise", "evaluate", "farthest_point_sampling", "geometry", "interop", "io",
-    "knn", "load_model", "metrics", "nearest", "nn", "noise", "ops", "outlier_eval",
+    "cli", "denoise", "denoise_file", "evaluate", "farthest_point_sampling", "geometry",
+    "interop", "io", "knn", "load_model", "metrics", "nearest", "nn", "noise", "ops", "outlier_eval",
     "outliers", "patch_weights", "pipeline", "remove_outliers", "sampling", "save_model",
-    "stitch", "train", "weights",
+    "stitch", "tiling", "train", "weights",
 ]
 
 

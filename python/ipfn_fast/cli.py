@@ -8,7 +8,9 @@ atomically and never onto the input file.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -123,7 +125,21 @@ def _cmd_denoise(args) -> int:
     outlier_spec = _outlier_spec(args.outliers)
     if args.outliers_action is not None and outlier_spec is None:
         raise CliError("--outliers-action goes with --outliers")
-    cloud = read_points(src)
+    if args.tile_points is not None and args.tile_points < 1:
+        raise CliError(f"--tile-points must be >= 1, got {args.tile_points}")
+    from ipfn_fast.io.stream import open_stream
+    from ipfn_fast.tiling import DEFAULT_TILE_POINTS
+
+    stream = open_stream(src, out)  # a count without reading a streamable file whole
+    if (args.dask is not None or args.resume
+            or stream.count > (args.tile_points or DEFAULT_TILE_POINTS)):
+        if args.save_example:
+            raise CliError("--save-example does not go with a tiled run")
+        return _denoise_tiled(args, src, out, device, outlier_spec)
+    if args.work_dir is not None:
+        raise CliError("--work-dir goes with a tiled run (--tile-points below the cloud's "
+                       f"{stream.count} points, --dask or --resume)")
+    cloud = stream.read_whole()
     if args.save_example:
         # The bundled input, in any format, for trying the Python API on a real file.
         write_points(args.save_example, cloud, force=args.force)
@@ -190,6 +206,43 @@ def _cmd_denoise(args) -> int:
         f"{seconds:.1f} s{note}; wrote {out}"
     )
     return 0
+
+
+def _denoise_tiled(args, src: Path, out: Path, device, outlier_spec) -> int:
+    """``ipfn-fast denoise`` of a cloud larger than a tile: :func:`ipfn_fast.denoise_file`."""
+    from ipfn_fast.tiling import denoise_file
+
+    if args.outliers_action is not None:
+        raise CliError("--outliers-action needs the whole cloud in memory; a tiled run keeps "
+                       "outliers in place, unchanged (pass a --tile-points above the cloud's "
+                       "size to drop or classify them)")
+    work = Path(args.work_dir) if args.work_dir else out.with_name(out.name + ".ipfn-work")
+    options = {"model": args.weights, "patch_size": args.patch_size, "seed_k": args.seed_k,
+               "niters": args.niters, "device": device, "precision": args.precision}
+    if args.guard is not None:
+        options["guard"] = args.guard
+    if outlier_spec is not None:
+        options["outliers"] = outlier_spec
+    try:
+        report = denoise_file(src, out, tile_points=args.tile_points, client=args.dask,
+                              force=args.force, progress=not args.no_progress,
+                              resume=args.resume, work_dir=work, **options)
+    except KeyboardInterrupt:
+        if work.exists():
+            print(f"ipfn-fast: interrupted; {work} keeps the finished tiles: rerun the same "
+                  "command with --resume to continue", file=sys.stderr)
+        return 130
+    except ValueError as err:  # the library names the argument; add the file
+        raise CliError(f"{src}: {err}") from None
+    resumed = f", {report.resumed_tiles} resumed" if report.resumed_tiles else ""
+    found = f"; {report.outliers} outliers kept in place" if outlier_spec is not None else ""
+    print(f"denoised {report.smoothed} of {report.points} points from {src} in "
+          f"{report.seconds:.1f} s ({report.tiles} tiles{resumed}{found}); wrote {out}")
+    return 0
+
+
+def _raise_interrupt(signum, frame):  # a signal handler: SIGTERM -> KeyboardInterrupt
+    raise KeyboardInterrupt
 
 
 def _cmd_info(args) -> int:
@@ -368,6 +421,18 @@ def _parser() -> argparse.ArgumentParser:
                         "drag a patch): statistical[:K,STD] = Open3D's "
                         "remove_statistical_outlier (default K=20, STD=2.0), or radius:R,MIN = "
                         "keep points with at least MIN other points closer than R (file units)")
+    d.add_argument("--tile-points", type=int, default=None, metavar="N",
+                   help="points per tile: a larger cloud is denoised in tiles with halos, "
+                        "streamed in bounded memory (default 1000000)")
+    d.add_argument("--dask", default=None, metavar="ADDRESS",
+                   help="run the tiles on Dask: local[:N] starts N local worker processes, "
+                        "an address (tcp://host:8786) uses a running scheduler whose "
+                        "workers see the work directory (pip install 'ipfn_fast[dask]')")
+    d.add_argument("--resume", action="store_true",
+                   help="continue an interrupted tiled run from its finished tiles")
+    d.add_argument("--work-dir", default=None, metavar="DIR",
+                   help="work directory of a tiled run (default OUT.ipfn-work beside OUT; "
+                        "removed at the end)")
     d.add_argument("--outliers-action", choices=("drop", "classify"), default=None,
                    help="with --outliers: drop (default) writes only the kept points, every "
                         "attribute filtered alike, so the output is NOT row-aligned with IN; "
@@ -430,6 +495,11 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exit_:  # argparse has printed its usage message
         return int(exit_.code or 0)
     handlers = {"denoise": _cmd_denoise, "info": _cmd_info, "eval": _cmd_eval}
+    previous = None
+    if args.command == "denoise" and threading.current_thread() is threading.main_thread():
+        # SIGTERM (kill, a batch scheduler) ends a run like Ctrl-C: temporary files are
+        # removed and a tiled run keeps its work directory for --resume.
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         return handlers[args.command](args)
     except (CliError, PointCloudFileError, FileExistsError, FileNotFoundError) as err:
@@ -438,6 +508,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:  # bad option values reported by the library
         print(f"ipfn-fast: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as err:  # e.g. not enough disk space for a tiled run's work directory
+        print(f"ipfn-fast: error: {err.strerror or err}", file=sys.stderr)
+        return EXIT_USAGE
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -353,7 +353,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
             fast: bool = True, precision: str = "auto", outliers: Any = None,
-            return_mask: bool = False, guard: float | None = None):
+            return_mask: bool = False, guard: float | None = None,
+            normalization: Normalization | None = None):
     """Denoise a point cloud with IterativePFN and generalized patch stitching.
 
     The cloud is normalised to the unit sphere (in float64), covered by
@@ -412,6 +413,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             evaluation meshes from 7.8 to 5.5 (Poisson-disk) and from 13.0 to 2.0 (scan
             lines), against 0.6 for the input itself (README, "Do no harm"). Costs one
             noise estimate.
+        normalization: None (each iteration normalises the cloud to its own unit sphere),
+            or the :class:`Normalization` to use instead: a tile of a larger cloud passes the
+            whole cloud's, so that a model without ``patch_radius`` sees its patches as in an
+            untiled run (:func:`ipfn_fast.denoise_file`).
 
     Returns:
         Same type (numpy / torch, same device; Open3D / trimesh point cloud), dtype and
@@ -441,6 +446,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         raise ValueError(f"weight_support must be a positive number, got {weight_support!r}")
     if batch_size is not None and (not isinstance(batch_size, (int, np.integer)) or batch_size < 1):
         raise ValueError(f"batch_size must be None or an integer >= 1, got {batch_size!r}")
+    if normalization is not None and not isinstance(normalization, Normalization):
+        raise ValueError(f"normalization must be None or a Normalization, got "
+                         f"{type(normalization).__name__}")
     if not isinstance(return_mask, bool):
         raise ValueError(f"return_mask must be True or False, got {return_mask!r}")  # noqa: TRY004 - every bad argument is a ValueError
     foreign = foreign_cloud(points)
@@ -489,7 +497,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
 
         max_move = float(guard) * estimate_noise(work) * unit_sphere(work).scale
     for _ in range(int(niters)):
-        unit, norm = normalize(work)
+        if normalization is None:
+            unit, norm = normalize(work)
+        else:
+            norm = normalization
+            unit = norm.apply(work).astype(np.float32)
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,

@@ -18,7 +18,7 @@ import numpy as np
 from ipfn_fast.io.cloud import PointCloud, fail
 from ipfn_fast.io.lzf import lzf_compress, lzf_decompress
 
-__all__ = ["read_pcd", "write_pcd"]
+__all__ = ["binary_layout", "read_pcd", "write_pcd"]
 
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS")
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2",
@@ -56,12 +56,9 @@ def _header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int, int]:
         header[key] = values
 
 
-def read_pcd(path: Path) -> PointCloud:
-    """Reads a PCD file: ``xyz`` (N, 3) float64, other fields (N,) or (N, COUNT) as typed."""
-    raw = path.read_bytes()
-    if not raw:
-        raise fail(path, "file is empty")
-    header, offset, data_line = _header(path, raw)
+def _layout(path: Path, header: dict[str, list[str]]):
+    """The header's record layout: (fields, sizes, types, counts, dtypes, width, height,
+    npoints, struct), validated."""
     try:
         fields = header["FIELDS"]
         sizes = [int(s) for s in header["SIZE"]]
@@ -92,6 +89,36 @@ def read_pcd(path: Path) -> PointCloud:
             for i, (d, c) in enumerate(zip(dtypes, counts))
         ]
     )
+    return fields, sizes, types, counts, dtypes, width, height, npoints, struct
+
+
+def binary_layout(path: Path) -> tuple[int, np.dtype, tuple[str, str, str], int] | None:
+    """Where the records of a ``DATA binary`` PCD lie, for memory-mapped streaming.
+
+    Returns:
+        ``(byte offset, record dtype, names of the x y z fields in it, point count)``, or
+        None for ascii and binary_compressed files (read whole).
+    """
+    with open(path, "rb") as fh:
+        raw = fh.read(1 << 20)  # a header is a few hundred bytes
+    header, offset, _ = _header(path, raw)
+    fields, *_, npoints, struct = _layout(path, header)
+    if header["DATA"][0] != "binary":
+        return None
+    if path.stat().st_size < offset + npoints * struct.itemsize:
+        raise fail(path, f"truncated binary PCD data for {npoints} points of "
+                         f"{struct.itemsize} bytes")  # fmt: skip
+    idx = {name: i for i, name in enumerate(fields)}
+    return offset, struct, (f"f{idx['x']}", f"f{idx['y']}", f"f{idx['z']}"), npoints
+
+
+def read_pcd(path: Path) -> PointCloud:
+    """Reads a PCD file: ``xyz`` (N, 3) float64, other fields (N,) or (N, COUNT) as typed."""
+    raw = path.read_bytes()
+    if not raw:
+        raise fail(path, "file is empty")
+    header, offset, data_line = _header(path, raw)
+    fields, sizes, types, counts, dtypes, width, height, npoints, struct = _layout(path, header)
     kind = header["DATA"][0]
     body = raw[offset:]
     if kind == "ascii":
