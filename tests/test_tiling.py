@@ -223,7 +223,7 @@ def test_other_formats_tile_and_keep_attributes(tmp_path, ext):
     assert e_w < 0.85 * e_n and abs(e_t / e_w - 1) < 0.05
 
 
-def test_weights_with_patch_radius_tile_alike(tmp_path, cloud_laz, untiled):
+def test_weights_with_patch_radius_tile_alike(tmp_path, cloud_laz):
     """Weights with a patch_radius see each patch at its own scale: no whole-cloud sphere."""
     import dataclasses
 
@@ -232,7 +232,7 @@ def test_weights_with_patch_radius_tile_alike(tmp_path, cloud_laz, untiled):
     shipped = load_model()
     model = IterativePFN(dataclasses.replace(shipped.config, patch_radius=0.32)).eval()
     model.load_state_dict(shipped.state_dict())
-    path, _, noisy = cloud_laz
+    path, _, _ = cloud_laz
     whole, tiled = tmp_path / "w.laz", tmp_path / "t.laz"
     denoise_file(path, whole, tile_points=10**9, model=model, **OPTS)
     report = denoise_file(path, tiled, tile_points=2500, model=model, **OPTS)
@@ -390,6 +390,15 @@ def test_cli_tiles_large_inputs(tmp_path, cloud_laz, tiled, capsys):
     assert code == 0
     assert "tiles" in capsys.readouterr().out
     assert np.array_equal(read_points(out).xyz, read_points(tiled[0]).xyz)
+    # --dask local:N starts (and closes) a LocalCluster of N worker processes.
+    code = main(["denoise", str(path), str(tmp_path / "dask.laz"), "--dask", "local:1",
+                 "--tile-points", "2500", "--patch-size", "300", "--seed-k", "2",
+                 "--no-progress"])
+    assert code == 0
+    assert (tmp_path / "dask.laz").read_bytes() == tiled[0].read_bytes()
+    code = main(["denoise", str(path), str(tmp_path / "y.laz"), "--dask", "local:0"])
+    assert code == 2
+    assert "local:N" in capsys.readouterr().err
     code = main(["denoise", str(path), str(tmp_path / "x.laz"), "--tile-points", "2500",
                  "--outliers", "statistical", "--outliers-action", "drop"])
     assert code == 2

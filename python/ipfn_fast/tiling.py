@@ -64,7 +64,7 @@ DEFAULT_TILE_POINTS = 1_000_000
 HALO_RADII = 2.0
 #: Rows per streaming chunk (also the grid of the result files' offsets).
 CHUNK_ROWS = 1 << 20
-_SAMPLE_MAX = 4_000_000
+_SAMPLE_MAX = 1_000_000  # planning memory stays ~0.2 GB whatever N
 _MANIFEST_VERSION = 1
 
 _BUCKET = np.dtype([("index", "<i8"), ("xyz", "<f8", (3,)), ("core", "u1")])
@@ -196,6 +196,7 @@ def split_tiles(sample: np.ndarray, weight: float, tile_points: int) -> TileLayo
             hi.append(box_hi)
             return n
         axis[n], value[n] = ax, split
+        del pts  # the children copy their own rows: keep one level's copy alive, not all
         l_hi, r_lo = box_hi.copy(), box_lo.copy()
         l_hi[ax] = r_lo[ax] = split
         left[n] = node(rows[go_left], box_lo, l_hi)
@@ -305,7 +306,24 @@ def run_tile(work_dir: str, tile: int, options: dict, count: int,
         np.savez(fh, offsets=offsets, smoothed=np.int64(smoothed), outliers=np.int64(outliers))
     with atomic_write(res_path, force=True) as fh:  # its existence marks the tile done
         res.tofile(fh)
-    return tile, len(res), smoothed, outliers
+    del rec, xyz, out, res
+    _release_freed_memory()
+    return tile, int(core.sum()), smoothed, outliers
+
+
+def _release_freed_memory() -> None:
+    """Give freed heap memory back to the OS (glibc ``malloc_trim``). Each tile's worker
+    threads allocate in their own malloc arenas, and without a trim the freed memory stays
+    with the process: peak RSS then grows with the number of tiles instead of staying at
+    one tile's worth."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to trim
+        pass
 
 
 def _task_threads() -> int:
@@ -474,6 +492,20 @@ def _facts(work: Path, t: int) -> tuple[np.ndarray, int, int]:
         return facts["offsets"], int(facts["smoothed"]), int(facts["outliers"])
 
 
+def _local_workers(client: Any) -> int | None:
+    """Worker count of a ``"local"`` / ``"local:N"`` client spec; None for anything else."""
+    if not isinstance(client, str) or not (client == "local" or client.startswith("local:")):
+        return None
+    spec = client.partition(":")[2]
+    try:
+        workers = int(spec) if spec else (os.cpu_count() or 1)
+    except ValueError:
+        workers = 0
+    if workers < 1:
+        raise ValueError(f"client {client!r}: 'local:N' needs a worker count N >= 1")
+    return workers
+
+
 def _open_client(client: Any):
     """``client`` -> (dask Client, cluster to close or None, threads per task or None)."""
     if not isinstance(client, str):
@@ -482,14 +514,8 @@ def _open_client(client: Any):
         from distributed import Client, LocalCluster
     except ImportError:
         raise ImportError("Dask runs need dask.distributed: pip install 'ipfn_fast[dask]'") from None
-    if client == "local" or client.startswith("local:"):
-        spec = client.partition(":")[2]
-        try:
-            workers = int(spec) if spec else (os.cpu_count() or 1)
-        except ValueError:
-            workers = 0
-        if workers < 1:
-            raise ValueError(f"client {client!r}: 'local:N' needs a worker count N >= 1")
+    workers = _local_workers(client)
+    if workers is not None:
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None)
         return Client(cluster), cluster, max(1, (os.cpu_count() or 1) // workers)
@@ -571,6 +597,7 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
     started = time.perf_counter()
     src, dst = Path(src), Path(dst)
     options = _check_options(dict(denoise_options))
+    _local_workers(client)  # a bad "local:N" fails before any work
     if tile_points is None:
         tile_points = DEFAULT_TILE_POINTS
     if isinstance(tile_points, bool) or not isinstance(tile_points, (int, np.integer)) \
