@@ -516,8 +516,10 @@ def _open_client(client: Any):
         raise ImportError("Dask runs need dask.distributed: pip install 'ipfn_fast[dask]'") from None
     workers = _local_workers(client)
     if workers is not None:
+        # dashboard_address=":0": any free port (None means 8787, which another cluster or
+        # another user of this machine may hold).
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=":0")
         return Client(cluster), cluster, max(1, (os.cpu_count() or 1) // workers)
     return Client(client), None, None
 
