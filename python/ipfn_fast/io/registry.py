@@ -68,6 +68,21 @@ def _format(path: Path) -> Format:
     return FORMATS[ext]
 
 
+def source_format(path: Path) -> Format:
+    """The format of an input file, after checking that it exists and is not empty.
+
+    Raises:
+        PointCloudFileError: unknown extension or empty file (naming it).
+        FileNotFoundError: the file does not exist.
+    """
+    fmt = _format(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise fail(path, "file is empty")
+    return fmt
+
+
 def read_points(path: str | os.PathLike) -> PointCloud:
     """Reads a point-cloud file.
 
@@ -86,11 +101,7 @@ def read_points(path: str | os.PathLike) -> PointCloud:
         FileNotFoundError: the file does not exist.
     """
     path = Path(path)
-    fmt = _format(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    if path.stat().st_size == 0:
-        raise fail(path, "file is empty")
+    fmt = source_format(path)
     try:
         cloud = fmt.reader(path)
     except PointCloudFileError:

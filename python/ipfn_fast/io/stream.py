@@ -36,7 +36,7 @@ import numpy as np
 
 from ipfn_fast.io.atomic import atomic_path, atomic_write
 from ipfn_fast.io.cloud import PointCloud, fail
-from ipfn_fast.io.registry import _format, _same_file, read_points, write_points
+from ipfn_fast.io.registry import _format, _same_file, read_points, source_format, write_points
 
 __all__ = ["CloudStream", "open_stream"]
 
@@ -285,11 +285,7 @@ def open_stream(src: str | os.PathLike, dst: str | os.PathLike | None = None) ->
         PointCloudFileError: unknown extension, empty or malformed file (naming it).
     """
     path = Path(src)
-    fmt = _format(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    if path.stat().st_size == 0:
-        raise fail(path, "file is empty")
+    fmt = source_format(path)
     same = dst is None or _format(Path(dst)).name == fmt.name
     layout = None
     if same and fmt.name == "las":
