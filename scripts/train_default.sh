@@ -6,9 +6,10 @@
 #   evaluation (never trained on, never validated on): EVAL_MESHES
 #   validation (ReduceLROnPlateau and the best checkpoint): VAL_MESHES
 #   training: every other mesh of the folder
-# Run v2 (patch-radius normalisation, noise 0-3 %, four sampling patterns, bf16 autocast)
-# was started from the v0.1 lite weights: INIT_FROM=<v0.1 default.safetensors> for a new run
-# (ignored once the run folder has a checkpoint).
+# Run v3 (the v0.1 unit-sphere normalisation, noise 0-3 %, four sampling patterns, bf16
+# autocast) starts from the v0.1 lite weights: INIT_FROM=<v0.1 default.safetensors> for a new
+# run (ignored once the run folder has a checkpoint). Run v2 (patch-radius normalisation,
+# PATCH_RADIUS=0.25 RUN_DIR=runs/v2) did not converge on two cores (model card).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data/meshes}
@@ -16,8 +17,8 @@ EVAL_MESHES="fertility.obj,m355.off,cycloidal.ply,chair_model.obj,ADIS16480.STL,
 VAL_MESHES="$DATA/m60.off $DATA/trim-star.obj"
 exec python3 -m ipfn_fast.train \
   --meshes "$DATA" --exclude "$EVAL_MESHES" --val $VAL_MESHES \
-  --out "${RUN_DIR:-runs/v2}" --preset "${PRESET:-lite}" \
+  --out "${RUN_DIR:-runs/v3}" --preset "${PRESET:-lite}" --patch-radius "${PATCH_RADIUS:-none}" \
   ${INIT_FROM:+--init-from "$INIT_FROM"} \
-  --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-5e-4}" --patience "${PATIENCE:-3}" \
+  --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-1e-4}" --patience "${PATIENCE:-3}" \
   --precision "${PRECISION:-auto}" --val-every "${VAL_EVERY:-100}" --hours "${HOURS:-2.5}" \
   --no-progress "$@"

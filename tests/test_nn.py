@@ -222,6 +222,48 @@ def test_fast_path_accepts_rust_first_layer_graph():
     torch.testing.assert_close(fast(x, first_index=first), fast(x), rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("chunk_bytes", [1 << 12, 1 << 22])
+def test_rust_edge_kernels_are_bit_identical_to_torch_ops(dtype, chunk_bytes, one_torch_thread):
+    """The CPU path (Rust gather+add+ReLU and max+bias+ReLU+node kernels around the matmul)
+    against the PyTorch formulation, every layer shape of lite, in one chunk and in many."""
+    fast = make_model("lite", seed=4).fuse(chunk_bytes=chunk_bytes).with_precision(dtype)
+    gen = torch.Generator().manual_seed(4)
+    module = fast.iteration_modules[0]
+    for conv in [*module.convs, module.last_conv]:
+        x = torch.randn(3, 300, conv.in_channels, generator=gen).to(conv.point_weight_t.dtype)
+        index = fast_graph(x.float(), conv.k)
+        with torch.inference_mode():
+            per_point = torch.addmm(conv.point_bias, x.reshape(-1, conv.in_channels),
+                                    conv.point_weight_t)
+            got, want = conv.edges_rust(per_point, index), conv.edges_torch(per_point, index)
+        assert got.dtype == want.dtype == conv.point_weight_t.dtype
+        assert torch.equal(got, want), (conv.in_channels, conv.out_channels)
+
+
+def test_rust_edge_kernels_reject_bad_arguments():
+    from ipfn_fast import _core
+
+    pp = np.zeros((20, 12), np.float32)  # 2 patches of 10 points, F' = 4
+    index = np.zeros((20, 3), np.int64)
+    edges = np.zeros((60, 4), np.float32)
+    with pytest.raises(ValueError, match="index must lie in"):
+        _core.edge_relu(pp, index + 10, 10, 0, 20, edges)
+    with pytest.raises(ValueError, match="stop"):
+        _core.edge_relu(pp, index, 10, 0, 21, edges)
+    with pytest.raises(ValueError, match="edges must have F = 4"):
+        _core.edge_relu(pp, index, 10, 0, 20, np.zeros((60, 5), np.float32))
+    with pytest.raises(ValueError, match="all be float32 or all bfloat16"):
+        _core.edge_relu(pp, index, 10, 0, 20, edges.astype(np.int16))
+    with pytest.raises(ValueError, match="3 F columns"):
+        _core.edge_relu(np.zeros((20, 13), np.float32), index, 10, 0, 20, edges)
+    out = np.zeros((20, 4), np.float32)
+    with pytest.raises(ValueError, match="bias must have F = 4"):
+        _core.edge_max(edges, pp, np.zeros(3, np.float32), 3, 10, 0, 20, out)
+    with pytest.raises(ValueError, match="product must hold"):
+        _core.edge_max(edges[:30], pp, np.zeros(4, np.float32), 3, 10, 0, 20, out)
+
+
 def test_fuse_is_a_snapshot_and_inference_only():
     model = make_model("lite")
     fast = model.fuse()

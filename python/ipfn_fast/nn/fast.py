@@ -14,6 +14,11 @@ Every transformation here is exact algebra (up to float rounding) on an eval-mod
    ``(N k, F')`` edge tensors are produced and reduced in chunks of points, so the gather,
    the second matmul and the max over ``k`` stay in cache and the full edge tensor is never
    materialised (``32,000 x 512`` floats = 64 MB per patch for the paper's last layer).
+5. On the CPU the memory-bound edge work around that matmul is two Rust kernels
+   (``_core.edge_relu``: gather + add + ReLU; ``_core.edge_max``: max over k + bias + ReLU
+   + node add), one pass each, bit-identical to the PyTorch ops they replace (float32 and
+   bf16). As PyTorch ops they were four to six passes of 32-512-byte row copies and took
+   3-4x the matmul's time in bf16 (lite: 145 -> 44 ms per patch on one core).
 
 The kNN graphs are those of :func:`ipfn_fast.nn.layers.knn_graph`, computed on the fast
 path's own features; on generic inputs they are the reference's graphs (a near-tie at the
@@ -38,6 +43,14 @@ __all__ = ["FastIterativePFN", "FusedEdgeConv", "fast_graph", "fold_batch_norm"]
 DEFAULT_CHUNK_BYTES = 4 << 20
 
 GraphFn = Callable[[Tensor, int], Tensor]
+
+# Precisions the Rust core's edge kernels handle (float64 and GPUs use PyTorch ops).
+_RUST_DTYPES = (torch.float32, torch.bfloat16)
+
+
+def _as_numpy(t: Tensor):
+    """A numpy view of a contiguous CPU tensor; bf16 as its int16 bit patterns."""
+    return (t.view(torch.int16) if t.dtype == torch.bfloat16 else t).numpy()
 
 
 def fast_graph(features: Tensor, k: int) -> Tensor:
@@ -138,27 +151,72 @@ class FusedEdgeConv(nn.Module):
     def forward(self, x: Tensor, index: Tensor) -> Tensor:
         x = x.to(self.point_weight_t.dtype)  # the layer's precision (float32 or bf16)
         batch, num_points, _ = x.shape
-        k = index.shape[-1]
-        width = self.out_channels
         per_point = torch.addmm(self.point_bias, x.reshape(-1, self.in_channels), self.point_weight_t)
-        center, neighbour, node = per_point.split(width, dim=1)
-        node = node.relu()
-        # Global row numbers of the neighbours in the flattened (B*N, F') tensors.
-        offsets = torch.arange(batch, device=x.device).mul_(num_points).view(batch, 1, 1)
-        flat_index = (index + offsets).reshape(batch * num_points, k)
-        neighbour = neighbour.contiguous()
-        center = center.contiguous()
-        rows = batch * num_points
-        edge_max = torch.empty(rows, width, dtype=x.dtype, device=x.device)
-        chunk = max(1, self.chunk_bytes // (k * width * x.element_size()))
-        if x.device.type != "cpu" or torch.get_num_threads() > 1:
+        if x.device.type == "cpu" and x.dtype in _RUST_DTYPES:
+            out = self.edges_rust(per_point, index)
+        else:
+            out = self.edges_torch(per_point, index)
+        return out.view(batch, num_points, self.out_channels)
+
+    def _chunk_rows(self, rows: int, k: int, element_size: int, cpu: bool) -> int:
+        if not cpu or torch.get_num_threads() > 1:
             # GPUs want big kernels. With intra-op CPU threads every op ends at a barrier,
             # and on a shared machine chunking measured 2x slower than one big op (paper
             # model, 2 threads); memory stays bounded by the caller's batch size.
             # (denoise runs batches side by side with one thread each: chunked.)
-            chunk = rows
+            return rows
+        return max(1, self.chunk_bytes // (k * self.out_channels * element_size))
+
+    def edges_rust(self, per_point: Tensor, index: Tensor) -> Tensor:
+        """The edge half on the CPU: the Rust core's ``edge_relu`` (gather, add, ReLU in one
+        pass) and ``edge_max`` (max over k, bias, ReLU, node add in one pass) around the
+        PyTorch matmul, chunk by chunk. Bit-identical to :meth:`edges_torch`.
+
+        Shapes: ``per_point`` ``(B N, 3 F')`` = ``[centre | neighbour | node]``; ``index``
+        ``(B, N, k)`` local; returns ``(B N, F')``.
+        """
+        from ipfn_fast import _core
+
+        batch, num_points, k = index.shape
+        rows, width = batch * num_points, self.out_channels
+        threads = torch.get_num_threads()
+        chunk = self._chunk_rows(rows, k, per_point.element_size(), cpu=True)
+        per_point = per_point.contiguous()
+        pp = _as_numpy(per_point)
+        idx = index.reshape(rows, k).to(torch.int64).contiguous().numpy()
+        bias = _as_numpy(self.edge_bias)
+        out = torch.empty(rows, width, dtype=per_point.dtype)
+        out_np = _as_numpy(out)
+        edge_buf = torch.empty(min(chunk, rows) * k, width, dtype=per_point.dtype)
+        product_buf = torch.empty_like(edge_buf)
+        edge_np, product_np = _as_numpy(edge_buf), _as_numpy(product_buf)
+        for start in range(0, rows, chunk):
+            stop = min(rows, start + chunk)
+            count = (stop - start) * k
+            _core.edge_relu(pp, idx, num_points, start, stop, edge_np[:count], threads)
+            torch.mm(edge_buf[:count], self.edge_weight_t, out=product_buf[:count])
+            _core.edge_max(product_np[:count], pp, bias, k, num_points, start, stop, out_np,
+                           threads)
+        return out
+
+    def edges_torch(self, per_point: Tensor, index: Tensor) -> Tensor:
+        """The edge half in PyTorch ops (GPUs, float64, and the reference of
+        :meth:`edges_rust`). Shapes as there."""
+        batch, num_points, k = index.shape
+        width = self.out_channels
+        device, dtype = per_point.device, per_point.dtype
+        center, neighbour, node = per_point.split(width, dim=1)
+        node = node.relu()
+        # Global row numbers of the neighbours in the flattened (B*N, F') tensors.
+        offsets = torch.arange(batch, device=device).mul_(num_points).view(batch, 1, 1)
+        flat_index = (index + offsets).reshape(batch * num_points, k)
+        neighbour = neighbour.contiguous()
+        center = center.contiguous()
+        rows = batch * num_points
+        edge_max = torch.empty(rows, width, dtype=dtype, device=device)
+        chunk = self._chunk_rows(rows, k, per_point.element_size(), cpu=device.type == "cpu")
         # Chunk buffers reused across chunks: no allocator round trip per chunk.
-        edge_buf = torch.empty(min(chunk, rows) * k, width, dtype=x.dtype, device=x.device)
+        edge_buf = torch.empty(min(chunk, rows) * k, width, dtype=dtype, device=device)
         product_buf = torch.empty_like(edge_buf)
         for start in range(0, rows, chunk):
             stop = min(rows, start + chunk)
@@ -169,7 +227,7 @@ class FusedEdgeConv(nn.Module):
             product = torch.mm(edges, self.edge_weight_t, out=product_buf[:count])
             torch.amax(product.view(stop - start, k, width), dim=1, out=edge_max[start:stop])
         edge_max.add_(self.edge_bias).relu_()
-        return (node + edge_max).view(batch, num_points, width)
+        return node + edge_max
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, k={self.k}, aggr=max, fused"

@@ -22,6 +22,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--preset", default="lite", help="model preset: lite, paper, dpfn")
     parser.add_argument("--num-modules", type=int, default=None, help="override the number of ItMs")
     parser.add_argument("--k", type=int, default=None, help="override the graphs' k")
+    parser.add_argument("--patch-radius", default=None,
+                        help="override the input scaling: a radius (each patch scaled to it) "
+                             "or 'none' (the whole cloud's unit sphere, as the v0.1 weights)")
     parser.add_argument("--resolutions", default="10000,30000,50000")
     parser.add_argument("--samplings", default="poisson,uniform,uneven,scanline",
                         help="surface sampling patterns of the training clouds")
@@ -81,6 +84,13 @@ def run_from_args(args: argparse.Namespace) -> int:
         overrides["num_modules"] = args.num_modules
     if args.k is not None:
         overrides["k"] = args.k
+    if args.patch_radius is not None:
+        text = str(args.patch_radius).strip().lower()
+        try:
+            overrides["patch_radius"] = None if text == "none" else float(text)
+        except ValueError:
+            raise ValueError(f"--patch-radius must be a number or 'none', "
+                             f"got {args.patch_radius!r}") from None
     model_config = config_from_preset(args.preset, **overrides)
     samplings = tuple(s for s in args.samplings.split(",") if s)
     weights = TrainConfig().sampling_weights

@@ -5,6 +5,7 @@
 //! squared distances are in those units squared; indices are into the caller's point array.
 //! Every kernel takes `num_threads` (-1 = all cores, 0 or 1 = serial) and gives the same
 //! result for every thread count.
+pub mod edge;
 pub mod error;
 pub mod feature_knn;
 pub mod fps;

@@ -65,8 +65,81 @@ pub fn with_threads<R: Send, F: FnOnce() -> R + Send>(num_threads: i64, f: F) ->
     pool_for(threads).install(f)
 }
 
-/// Run `f` on a one-thread pool so that nested rayon calls stay serial even when the
-/// caller is not inside any pool (which would otherwise start rayon's global pool).
+/// Run `f` on a one-thread pool of the calling thread's own, so that nested rayon calls
+/// stay serial even when the caller is not inside any pool (which would otherwise start
+/// rayon's global pool). One pool per calling thread, not one per process: with a shared
+/// one-thread pool, serial calls from different threads (the pipeline's batch workers, a
+/// server's request threads) queued behind each other and never ran at the same time.
 fn with_serial<R: Send, F: FnOnce() -> R + Send>(f: F) -> R {
-    pool_for(1).install(f)
+    if rayon::current_thread_index().is_some() && rayon::current_num_threads() == 1 {
+        return f(); // already on a one-thread pool (a nested call)
+    }
+    let pid = std::process::id();
+    let pool = SERIAL.with(|cell| {
+        let mut slot = cell.borrow_mut();
+        if slot.as_ref().is_some_and(|(owner, _)| *owner != pid) {
+            // Forked child: the pool's thread lives only in the parent.
+            if let Some(stale) = slot.take() {
+                std::mem::forget(stale);
+            }
+        }
+        slot.get_or_insert_with(|| {
+            let pool = ThreadPoolBuilder::new()
+                .num_threads(1)
+                .thread_name(|_| "ipfn-serial".to_string())
+                .build()
+                .expect("failed to spawn a rayon worker thread");
+            (pid, Arc::new(pool))
+        })
+        .1
+        .clone()
+    });
+    pool.install(f)
+}
+
+thread_local! {
+    /// The calling thread's one-thread pool and the pid that built it.
+    static SERIAL: std::cell::RefCell<Option<(u32, Arc<ThreadPool>)>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::time::{Duration, Instant};
+
+    /// Serial calls from two threads must be able to run at the same time: each waits
+    /// (up to 20 s) inside the call for the other to arrive. With one shared one-thread
+    /// pool the second call could not start until the first returned.
+    #[test]
+    fn serial_calls_from_two_threads_overlap() {
+        let inside = AtomicUsize::new(0);
+        let both = std::thread::scope(|s| {
+            let calls: Vec<_> = (0..2)
+                .map(|_| {
+                    s.spawn(|| {
+                        with_threads(1, || {
+                            inside.fetch_add(1, Ordering::SeqCst);
+                            let deadline = Instant::now() + Duration::from_secs(20);
+                            while inside.load(Ordering::SeqCst) < 2 && Instant::now() < deadline {
+                                std::thread::yield_now();
+                            }
+                            inside.load(Ordering::SeqCst) == 2
+                        })
+                    })
+                })
+                .collect();
+            calls.into_iter().map(|c| c.join().unwrap()).collect::<Vec<_>>()
+        });
+        assert_eq!(both, vec![true, true]);
+    }
+
+    #[test]
+    fn nested_serial_call_runs_inline() {
+        let outer = with_threads(1, || rayon::current_thread_index());
+        let nested = with_threads(1, || with_threads(1, || rayon::current_num_threads()));
+        assert_eq!(outer, Some(0));
+        assert_eq!(nested, 1);
+    }
 }

@@ -6,6 +6,7 @@
 use pyo3::prelude::*;
 
 mod convert;
+mod edge;
 mod graph;
 mod metrics;
 mod ops;
@@ -16,6 +17,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     ops::register(m)?;
     graph::register(m)?;
+    edge::register(m)?;
     metrics::register(m)?;
     outliers::register(m)?;
     Ok(())
