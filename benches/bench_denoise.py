@@ -1,46 +1,187 @@
-"""End-to-end ``denoise`` throughput on the CPU: float32 against bfloat16, side by side.
+"""End-to-end ``denoise`` on the CPU: float32 against bfloat16 side by side, the matmul floor,
+the pre/post-processing share, and stitching against numpy in the same run.
 
-    python benches/bench_denoise.py                     # 50K points, 2 rounds, ~3 minutes
-    python benches/bench_denoise.py --points 10000 --rounds 3
+    python benches/bench_denoise.py                           # lite 50K + paper 50K (~10 min)
+    python benches/bench_denoise.py --presets lite --rounds 3 # lite only (~2 min)
+    python benches/bench_denoise.py --points 10000 --seed-k 3
 
-A noisy (1 %) Poisson-disk sample of a procedural torus (no data files needed), the shipped
-weights, default settings; the precisions alternate round by round so that a shared
-machine's load hits both alike. Prints seconds and points/s (medians) per precision.
+A noisy (1 %) Poisson-disk sample of a procedural torus (no data files needed). ``lite`` runs
+the shipped weights, ``paper`` random weights of the paper's architecture (speed does not
+depend on the values). The precisions alternate round by round so that a shared machine's
+load hits both alike; times are medians.
+
+Columns: seconds and points/s of the whole call; ``pre/post`` = the share of the wall time
+outside :func:`ipfn_fast.pipeline.filter_patches` (normalisation, FPS seeds, kNN patches,
+weights, argmax stitching); ``floor`` = the network's FLOPs (graphs' distance products
+included, counted analytically) over the matmul rate measured here on all cores in that
+precision; ``of floor`` = floor / time in the network.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 
 import ipfn_fast
 import numpy as np
+import torch
 import trimesh
+from ipfn_fast import pipeline
+from ipfn_fast.nn import IterativePFN, config_from_preset
 from ipfn_fast.noise import add_noise
 from ipfn_fast.sampling import poisson_disk_sample
+
+
+def network_flops(config, num_points: int) -> float:
+    """FLOPs (multiply-add = 2) of one fused forward on one patch, graphs' distances included."""
+    n, k, total = num_points, config.k, 0.0
+
+    def edgeconv(f_in: int, f_out: int, graph_dim: int) -> float:
+        return (2 * n * n * graph_dim  # kNN distance products
+                + 2 * n * f_in * 3 * f_out  # per-point matmul: centre, neighbour, node terms
+                + 2 * n * k * f_out * f_out)  # second edge Linear on every edge
+
+    for _ in range(config.num_modules):
+        widths = (3, *config.encoder_widths)
+        total += sum(edgeconv(a, b, a) for a, b in itertools.pairwise(widths))
+        total += edgeconv(sum(config.encoder_widths), config.embed_dim, config.encoder_widths[-1])
+        sizes = (config.embed_dim, *config.decoder_widths, 3)
+        total += sum(2 * n * a * b for a, b in itertools.pairwise(sizes))
+    return total
+
+
+def matmul_rate(dtype: torch.dtype, threads: int) -> float:
+    """GFLOP/s of a (16000 x 128) @ (128 x 128) product (lite's last edge layer; 8 patches'
+    worth) on ``threads`` threads running side by side, one torch thread each, as denoise."""
+    import concurrent.futures as cf
+
+    a = torch.randn(16000, 128).to(dtype)
+    b = torch.randn(128, 128).to(dtype)
+    flops = 2 * 16000 * 128 * 128
+
+    def run(reps: int) -> None:
+        torch.set_num_threads(1)
+        for _ in range(reps):
+            torch.mm(a, b)
+
+    with cf.ThreadPoolExecutor(threads) as pool:
+        list(pool.map(run, [3] * threads))  # warm-up
+        best = []
+        for _ in range(5):
+            start = time.perf_counter()
+            list(pool.map(run, [20] * threads))
+            best.append(time.perf_counter() - start)
+    return threads * 20 * flops / statistics.median(best) / 1e9
+
+
+def stitch_vs_numpy(n: int, repeats: int = 7) -> tuple[float, float]:
+    """(ours, numpy maximum.at scatter + gather) seconds for one argmax stitch of n points."""
+    rng = np.random.default_rng(0)
+    pts = rng.standard_normal((n, 3)).astype(np.float32)
+    seeds = ipfn_fast.farthest_point_sampling(pts, 6 * n // 1000, start=0)
+    idx, d = ipfn_fast.build_patches(pts, seeds, 1000)
+    w = ipfn_fast.patch_weights(d)
+    vals = pts[idx] + np.float32(0.01)
+
+    def scatter():
+        flat_idx, flat_w = idx.ravel(), w.ravel()
+        best = np.full(n, -np.inf, np.float32)
+        np.maximum.at(best, flat_idx, flat_w)
+        win = flat_w == best[flat_idx]
+        first = np.full(n, np.iinfo(np.int64).max)
+        np.minimum.at(first, flat_idx[win], np.flatnonzero(win))
+        out = np.zeros((n, 3), np.float32)
+        covered = first < np.iinfo(np.int64).max
+        out[covered] = vals.reshape(-1, 3)[first[covered]]
+        return out
+
+    def median(fn) -> float:
+        fn()
+        runs = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            runs.append(time.perf_counter() - start)
+        return statistics.median(runs)
+
+    np.testing.assert_array_equal(ipfn_fast.stitch(idx, w, vals, n)[0], scatter())
+    return median(lambda: ipfn_fast.stitch(idx, w, vals, n)), median(scatter)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=50000)
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--presets", default="lite,paper")
+    parser.add_argument("--paper-rounds", type=int, default=1, help="rounds for the paper model")
+    parser.add_argument("--seed-k", type=float, default=None, help="default: denoise's")
     args = parser.parse_args()
+    threads = torch.get_num_threads()
     mesh = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
     clean = poisson_disk_sample(np.asarray(mesh.vertices), np.asarray(mesh.faces), args.points)
     noisy = add_noise(clean, "gaussian", 0.01, seed=1)
-    ipfn_fast.denoise(noisy[:3000])  # warm-up: weights, thread pools, kernels
-    times: dict[str, list[float]] = {"float32": [], "bfloat16": []}
-    for _ in range(args.rounds):
+    options = {} if args.seed_k is None else {"seed_k": args.seed_k}
+    seed_k = options.get("seed_k", 6)
+
+    inside = [0.0]
+    filter_patches = pipeline.filter_patches
+
+    def timed_filter(*a, **kw):
+        start = time.perf_counter()
+        try:
+            return filter_patches(*a, **kw)
+        finally:
+            inside[0] += time.perf_counter() - start
+
+    pipeline.filter_patches = timed_filter
+    rates = {p: matmul_rate(d, threads) for p, d in
+             (("float32", torch.float32), ("bfloat16", torch.bfloat16))}
+    print(f"torch {torch.__version__}, {threads} cores; matmul (16000x128)@(128x128), "
+          f"{threads} side by side: float32 {rates['float32']:.0f} GFLOP/s, "
+          f"bfloat16 {rates['bfloat16']:.0f} GFLOP/s", flush=True)
+    rows = []
+    for preset in args.presets.split(","):
+        if preset == "lite":
+            model = None
+            config = pipeline.resolve_model(None).config
+        else:
+            torch.manual_seed(0)
+            model = IterativePFN(config_from_preset(preset)).eval().fuse()
+            config = model.config
+        ipfn_fast.denoise(noisy[:3000], model, **options)  # warm-up: weights, pools, kernels
+        times: dict[str, list[tuple[float, float]]] = {"float32": [], "auto": []}
+        rounds = args.rounds if preset == "lite" else args.paper_rounds
+        for _ in range(rounds):
+            for precision, runs in times.items():
+                inside[0] = 0.0
+                start = time.perf_counter()
+                ipfn_fast.denoise(noisy, model, precision=precision, **options)
+                runs.append((time.perf_counter() - start, inside[0]))
+                print(f"  {preset} {precision}: {runs[-1][0]:.1f} s", flush=True)
+        patches = int(seed_k * args.points // 1000)
+        flops = network_flops(config, 1000) * patches
         for precision, runs in times.items():
-            start = time.perf_counter()
-            ipfn_fast.denoise(noisy, precision=precision)
-            runs.append(time.perf_counter() - start)
-    print(f"\n| precision | {args.points // 1000}K points, s (median) | points/s |")
-    print("|---|---|---|")
-    for precision, runs in times.items():
-        sec = statistics.median(runs)
-        print(f"| {precision} | {sec:.1f} | {args.points / sec:.0f} |")
+            total = statistics.median(r[0] for r in runs)
+            net = statistics.median(r[1] for r in runs)
+            dtype = pipeline.resolve_precision(precision, "cpu")
+            floor = flops / (rates[str(dtype).replace("torch.", "")] * 1e9)
+            rows.append((preset, precision, str(dtype).replace("torch.", ""), total,
+                         args.points / total, (total - net) / total, floor, floor / net,
+                         flops / patches / 1e9))
+    ours, numpy_time = stitch_vs_numpy(args.points)
+    print(f"\n{args.points // 1000}K points, seed_k {seed_k:g} ({patches} patches of 1000), "
+          f"medians of {args.rounds} (lite) / {args.paper_rounds} (paper) rounds\n")
+    print("| preset | precision | runs as | seconds | points/s | pre/post | GFLOP/patch | "
+          "floor (s) | of floor |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for preset, precision, ran, total, rate, share, floor, of_floor, gflop in rows:
+        print(f"| {preset} | {precision} | {ran} | {total:.1f} | {rate:,.0f} | {share:.1%} | "
+              f"{gflop:.2f} | {floor:.2f} | {of_floor:.0%} |")
+    print(f"\nargmax stitching at {args.points // 1000}K points: ours {ours * 1e3:.2f} ms, "
+          f"numpy maximum.at scatter + gather {numpy_time * 1e3:.2f} ms: "
+          f"{numpy_time / ours:.2f}x")
     return 0
 
 

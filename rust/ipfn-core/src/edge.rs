@@ -69,6 +69,17 @@ fn relu(x: f32) -> f32 {
     }
 }
 
+/// Which rows a call works on: patches of `n` points, `k` neighbours, layer width `width`
+/// (F'), rows `start..stop` of the `(B N)` points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EdgeRows {
+    pub width: usize,
+    pub n: usize,
+    pub k: usize,
+    pub start: usize,
+    pub stop: usize,
+}
+
 fn check_layout(
     per_point_len: usize,
     rows: usize,
@@ -89,7 +100,7 @@ fn check_layout(
             3 * width
         ));
     }
-    if rows % n != 0 {
+    if !rows.is_multiple_of(n) {
         return invalid(format!(
             "per_point has {rows} rows, not a whole number of patches of N = {n} points"
         ));
@@ -110,17 +121,23 @@ fn check_layout(
 pub fn edge_relu<T: Lane>(
     per_point: &[T],
     index: &[i64],
-    width: usize,
-    n: usize,
-    k: usize,
-    start: usize,
-    stop: usize,
+    rows_of: EdgeRows,
     edges: &mut [T],
     num_threads: i64,
 ) -> Result<()> {
-    let rows = if k == 0 { 0 } else { index.len() / k };
+    let EdgeRows {
+        width,
+        n,
+        k,
+        start,
+        stop,
+    } = rows_of;
+    let rows = index.len().checked_div(k).unwrap_or(0);
     if k == 0 || index.len() != rows * k {
-        return invalid(format!("index must be a (rows, k) array with k > 0, got {} values", index.len()));
+        return invalid(format!(
+            "index must be a (rows, k) array with k > 0, got {} values",
+            index.len()
+        ));
     }
     check_layout(per_point.len(), rows, width, n, start, stop)?;
     if edges.len() != (stop - start) * k * width {
@@ -134,26 +151,14 @@ pub fn edge_relu<T: Lane>(
     if let Some(&bad) = local.iter().find(|&&i| i < 0 || i as u64 >= n as u64) {
         return invalid(format!("index must lie in [0, N = {n}), got {bad}"));
     }
-    let stride = 3 * width;
     let block = 64; // rows per task: ~64 k F values, a few hundred KB
+    let isa = Isa::detect();
     with_threads(num_threads, || {
         edges
             .par_chunks_mut(block * k * width)
             .enumerate()
             .for_each(|(task, out)| {
-                let r0 = start + task * block;
-                for (dr, out_row) in out.chunks_mut(k * width).enumerate() {
-                    let r = r0 + dr;
-                    let base = (r / n) * n;
-                    let center = &per_point[r * stride..r * stride + width];
-                    for (j, edge) in out_row.chunks_mut(width).enumerate() {
-                        let m = base + index[r * k + j] as usize;
-                        let nb = &per_point[m * stride + width..m * stride + 2 * width];
-                        for ((e, &c), &v) in edge.iter_mut().zip(center).zip(nb) {
-                            *e = T::put(relu(T::put(c.get() + v.get()).get()));
-                        }
-                    }
-                }
+                isa.relu_rows(per_point, index, width, n, k, start + task * block, out)
             });
     });
     Ok(())
@@ -166,20 +171,29 @@ pub fn edge_max<T: Lane>(
     product: &[T],
     per_point: &[T],
     bias: &[T],
-    width: usize,
-    n: usize,
-    k: usize,
-    start: usize,
-    stop: usize,
+    rows_of: EdgeRows,
     out: &mut [T],
     num_threads: i64,
 ) -> Result<()> {
+    let EdgeRows {
+        width,
+        n,
+        k,
+        start,
+        stop,
+    } = rows_of;
     if width == 0 || bias.len() != width {
-        return invalid(format!("bias must have F = {width} > 0 values, got {}", bias.len()));
+        return invalid(format!(
+            "bias must have F = {width} > 0 values, got {}",
+            bias.len()
+        ));
     }
     let rows = out.len() / width;
     if out.len() != rows * width {
-        return invalid(format!("out must be a (rows, F = {width}) array, got {} values", out.len()));
+        return invalid(format!(
+            "out must be a (rows, F = {width}) array, got {} values",
+            out.len()
+        ));
     }
     check_layout(per_point.len(), rows, width, n, start, stop)?;
     if k == 0 || product.len() != (stop - start) * k * width {
@@ -189,8 +203,8 @@ pub fn edge_max<T: Lane>(
             product.len()
         ));
     }
-    let stride = 3 * width;
     let block = 64;
+    let isa = Isa::detect();
     let target = &mut out[start * width..stop * width];
     with_threads(num_threads, || {
         target
@@ -198,28 +212,257 @@ pub fn edge_max<T: Lane>(
             .zip(product.par_chunks(block * k * width))
             .enumerate()
             .for_each(|(task, (out_rows, prod))| {
-                let mut acc = vec![0f32; width];
-                let r0 = start + task * block;
-                for (dr, (o, p)) in out_rows.chunks_mut(width).zip(prod.chunks(k * width)).enumerate() {
-                    let r = r0 + dr;
-                    for (a, &v) in acc.iter_mut().zip(&p[..width]) {
-                        *a = v.get();
-                    }
-                    for edge in p.chunks(width).skip(1) {
-                        for (a, &v) in acc.iter_mut().zip(edge) {
-                            let v = v.get();
-                            *a = if v > *a { v } else { *a };
-                        }
-                    }
-                    let node = &per_point[r * stride + 2 * width..(r + 1) * stride];
-                    for (((o, &a), &b), &nd) in o.iter_mut().zip(&acc).zip(bias).zip(node) {
-                        let e = relu(T::put(a + b.get()).get());
-                        *o = T::put(relu(nd.get()) + e);
-                    }
-                }
+                isa.max_rows(
+                    prod,
+                    per_point,
+                    bias,
+                    width,
+                    k,
+                    start + task * block,
+                    out_rows,
+                )
             });
     });
     Ok(())
+}
+
+/// Rows `r0..` of [`edge_relu`] (as many as `out` holds), with the layer widths of the
+/// shipped presets as compile-time constants (fully vectorised inner loops).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn relu_rows<T: Lane>(
+    pp: &[T],
+    idx: &[i64],
+    width: usize,
+    n: usize,
+    k: usize,
+    r0: usize,
+    out: &mut [T],
+) {
+    match width {
+        16 => relu_rows_w::<T, 16>(pp, idx, width, n, k, r0, out),
+        32 => relu_rows_w::<T, 32>(pp, idx, width, n, k, r0, out),
+        64 => relu_rows_w::<T, 64>(pp, idx, width, n, k, r0, out),
+        128 => relu_rows_w::<T, 128>(pp, idx, width, n, k, r0, out),
+        256 => relu_rows_w::<T, 256>(pp, idx, width, n, k, r0, out),
+        512 => relu_rows_w::<T, 512>(pp, idx, width, n, k, r0, out),
+        _ => relu_rows_w::<T, 0>(pp, idx, width, n, k, r0, out),
+    }
+}
+
+/// [`relu_rows`] for `W` columns (`W = 0`: `width` columns, known at run time).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn relu_rows_w<T: Lane, const W: usize>(
+    per_point: &[T],
+    index: &[i64],
+    width: usize,
+    n: usize,
+    k: usize,
+    r0: usize,
+    out: &mut [T],
+) {
+    let width = if W == 0 { width } else { W };
+    let stride = 3 * width;
+    for (dr, out_row) in out.chunks_mut(k * width).enumerate() {
+        let r = r0 + dr;
+        let base = (r / n) * n;
+        let center = &per_point[r * stride..r * stride + width];
+        for (j, edge) in out_row.chunks_mut(width).enumerate() {
+            let m = base + index[r * k + j] as usize;
+            let nb = &per_point[m * stride + width..m * stride + 2 * width];
+            for ((e, &c), &v) in edge.iter_mut().zip(center).zip(nb) {
+                *e = T::put(relu(T::put(c.get() + v.get()).get()));
+            }
+        }
+    }
+}
+
+/// Rows `r0..` of [`edge_max`] (as many as `out` holds); widths as in [`relu_rows`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn max_rows<T: Lane>(
+    prod: &[T],
+    pp: &[T],
+    bias: &[T],
+    width: usize,
+    k: usize,
+    r0: usize,
+    out: &mut [T],
+) {
+    match width {
+        16 => max_rows_w::<T, 16>(prod, pp, bias, width, k, r0, out),
+        32 => max_rows_w::<T, 32>(prod, pp, bias, width, k, r0, out),
+        64 => max_rows_w::<T, 64>(prod, pp, bias, width, k, r0, out),
+        128 => max_rows_w::<T, 128>(prod, pp, bias, width, k, r0, out),
+        256 => max_rows_w::<T, 256>(prod, pp, bias, width, k, r0, out),
+        512 => max_rows_w::<T, 512>(prod, pp, bias, width, k, r0, out),
+        _ => max_rows_w::<T, 0>(prod, pp, bias, width, k, r0, out),
+    }
+}
+
+/// [`max_rows`] for `W` columns (`W = 0`: `width` columns, known at run time).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn max_rows_w<T: Lane, const W: usize>(
+    product: &[T],
+    per_point: &[T],
+    bias: &[T],
+    width: usize,
+    k: usize,
+    r0: usize,
+    out: &mut [T],
+) {
+    let width = if W == 0 { width } else { W };
+    let stride = 3 * width;
+    let mut acc = vec![0f32; width];
+    for (dr, (o, p)) in out
+        .chunks_mut(width)
+        .zip(product.chunks(k * width))
+        .enumerate()
+    {
+        let r = r0 + dr;
+        for (a, &v) in acc.iter_mut().zip(&p[..width]) {
+            *a = v.get();
+        }
+        for edge in p.chunks(width).skip(1) {
+            for (a, &v) in acc.iter_mut().zip(edge) {
+                let v = v.get();
+                *a = if v > *a { v } else { *a };
+            }
+        }
+        let node = &per_point[r * stride + 2 * width..(r + 1) * stride];
+        for (((o, &a), &b), &nd) in o.iter_mut().zip(&acc).zip(bias).zip(node) {
+            let e = relu(T::put(a + b.get()).get());
+            *o = T::put(relu(nd.get()) + e);
+        }
+    }
+}
+
+/// Instruction set the row loops are compiled for (chosen at run time; the loops are plain
+/// Rust that the compiler vectorises, so every copy computes the same bits).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isa {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Isa {
+    fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+                return Isa::Avx512;
+            }
+            if is_x86_feature_detected!("avx2") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn relu_rows<T: Lane>(
+        self,
+        pp: &[T],
+        idx: &[i64],
+        width: usize,
+        n: usize,
+        k: usize,
+        r0: usize,
+        out: &mut [T],
+    ) {
+        match self {
+            Isa::Portable => relu_rows(pp, idx, width, n, k, r0, out),
+            // SAFETY: detect() saw the features these copies are compiled for.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { x86::relu_rows_avx2(pp, idx, width, n, k, r0, out) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::relu_rows_avx512(pp, idx, width, n, k, r0, out) },
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn max_rows<T: Lane>(
+        self,
+        prod: &[T],
+        pp: &[T],
+        bias: &[T],
+        width: usize,
+        k: usize,
+        r0: usize,
+        out: &mut [T],
+    ) {
+        match self {
+            Isa::Portable => max_rows(prod, pp, bias, width, k, r0, out),
+            // SAFETY: as above.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { x86::max_rows_avx2(prod, pp, bias, width, k, r0, out) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::max_rows_avx512(prod, pp, bias, width, k, r0, out) },
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+mod x86 {
+    use super::{max_rows, relu_rows, Lane};
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn relu_rows_avx512<T: Lane>(
+        pp: &[T],
+        idx: &[i64],
+        width: usize,
+        n: usize,
+        k: usize,
+        r0: usize,
+        out: &mut [T],
+    ) {
+        relu_rows(pp, idx, width, n, k, r0, out)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn relu_rows_avx2<T: Lane>(
+        pp: &[T],
+        idx: &[i64],
+        width: usize,
+        n: usize,
+        k: usize,
+        r0: usize,
+        out: &mut [T],
+    ) {
+        relu_rows(pp, idx, width, n, k, r0, out)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn max_rows_avx512<T: Lane>(
+        prod: &[T],
+        pp: &[T],
+        bias: &[T],
+        width: usize,
+        k: usize,
+        r0: usize,
+        out: &mut [T],
+    ) {
+        max_rows(prod, pp, bias, width, k, r0, out)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn max_rows_avx2<T: Lane>(
+        prod: &[T],
+        pp: &[T],
+        bias: &[T],
+        width: usize,
+        k: usize,
+        r0: usize,
+        out: &mut [T],
+    ) {
+        max_rows(prod, pp, bias, width, k, r0, out)
+    }
 }
 
 #[cfg(test)]
@@ -227,7 +470,9 @@ mod tests {
     use super::*;
 
     fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 
@@ -249,24 +494,35 @@ mod tests {
         let rows = b * n;
         let mut seed = 7u64;
         let per_point: Vec<f32> = (0..rows * 3 * width).map(|_| lcg(&mut seed)).collect();
-        let index: Vec<i64> = (0..rows * k).map(|i| ((i * 37 + i / 5) % n) as i64).collect();
+        let index: Vec<i64> = (0..rows * k)
+            .map(|i| ((i * 37 + i / 5) % n) as i64)
+            .collect();
         let bias: Vec<f32> = (0..width).map(|_| lcg(&mut seed)).collect();
         let (start, stop) = (17usize, 150usize);
         for threads in [1i64, 3] {
             let mut edges = vec![0f32; (stop - start) * k * width];
-            edge_relu(&per_point, &index, width, n, k, start, stop, &mut edges, threads).unwrap();
+            let rows_of = EdgeRows {
+                width,
+                n,
+                k,
+                start,
+                stop,
+            };
+            edge_relu(&per_point, &index, rows_of, &mut edges, threads).unwrap();
             for r in start..stop {
                 for j in 0..k {
                     let m = (r / n) * n + index[r * k + j] as usize;
                     for c in 0..width {
-                        let want = (per_point[r * 3 * width + c] + per_point[m * 3 * width + width + c]).max(0.0);
+                        let want = (per_point[r * 3 * width + c]
+                            + per_point[m * 3 * width + width + c])
+                            .max(0.0);
                         assert_eq!(edges[((r - start) * k + j) * width + c], want);
                     }
                 }
             }
             let product: Vec<f32> = edges.iter().map(|&e| e * 0.5 - 0.1).collect();
             let mut out = vec![-9f32; rows * width];
-            edge_max(&product, &per_point, &bias, width, n, k, start, stop, &mut out, threads).unwrap();
+            edge_max(&product, &per_point, &bias, rows_of, &mut out, threads).unwrap();
             for r in 0..rows {
                 for c in 0..width {
                     let got = out[r * width + c];
@@ -277,7 +533,8 @@ mod tests {
                     let m = (0..k)
                         .map(|j| product[((r - start) * k + j) * width + c])
                         .fold(f32::NEG_INFINITY, f32::max);
-                    let want = per_point[r * 3 * width + 2 * width + c].max(0.0) + (m + bias[c]).max(0.0);
+                    let want =
+                        per_point[r * 3 * width + 2 * width + c].max(0.0) + (m + bias[c]).max(0.0);
                     assert_eq!(got, want);
                 }
             }
@@ -288,18 +545,69 @@ mod tests {
     fn bf16_kernels_round_each_op() {
         let (n, k, width) = (10usize, 3usize, 4usize);
         let mut seed = 3u64;
-        let pp: Vec<Bf16> = (0..n * 3 * width).map(|_| Bf16::put(lcg(&mut seed) * 3.0)).collect();
+        let pp: Vec<Bf16> = (0..n * 3 * width)
+            .map(|_| Bf16::put(lcg(&mut seed) * 3.0))
+            .collect();
         let index: Vec<i64> = (0..n * k).map(|i| ((i * 7 + 1) % n) as i64).collect();
         let mut edges = vec![Bf16(0); n * k * width];
-        edge_relu(&pp, &index, width, n, k, 0, n, &mut edges, 1).unwrap();
+        edge_relu(
+            &pp,
+            &index,
+            EdgeRows {
+                width,
+                n,
+                k,
+                start: 0,
+                stop: n,
+            },
+            &mut edges,
+            1,
+        )
+        .unwrap();
         for r in 0..n {
             for j in 0..k {
                 let m = index[r * k + j] as usize;
                 for c in 0..width {
-                    let sum = Bf16::put(pp[r * 3 * width + c].get() + pp[m * 3 * width + width + c].get());
+                    let sum = Bf16::put(
+                        pp[r * 3 * width + c].get() + pp[m * 3 * width + width + c].get(),
+                    );
                     assert_eq!(edges[(r * k + j) * width + c].get(), sum.get().max(0.0));
                 }
             }
+        }
+    }
+
+    /// Every instruction-set copy of the row loops gives the same bits, for the const-width
+    /// specialisations and for a run-time width.
+    #[test]
+    fn instruction_sets_agree() {
+        let mut isas = vec![Isa::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") {
+                isas.push(Isa::Avx2);
+            }
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+                isas.push(Isa::Avx512);
+            }
+        }
+        for width in [16usize, 24, 128] {
+            let (n, k) = (40usize, 6usize);
+            let mut seed = width as u64;
+            let pp: Vec<Bf16> = (0..n * 3 * width)
+                .map(|_| Bf16::put(lcg(&mut seed)))
+                .collect();
+            let index: Vec<i64> = (0..n * k).map(|i| ((i * 13 + 5) % n) as i64).collect();
+            let bias: Vec<Bf16> = (0..width).map(|_| Bf16::put(lcg(&mut seed))).collect();
+            let mut results = Vec::new();
+            for isa in &isas {
+                let mut edges = vec![Bf16(0); n * k * width];
+                isa.relu_rows(&pp, &index, width, n, k, 0, &mut edges);
+                let mut out = vec![Bf16(0); n * width];
+                isa.max_rows(&edges, &pp, &bias, width, k, 0, &mut out);
+                results.push((edges, out));
+            }
+            assert!(results.windows(2).all(|w| w[0] == w[1]), "width {width}");
         }
     }
 
@@ -308,15 +616,68 @@ mod tests {
         let pp = vec![0f32; 10 * 3 * 4];
         let mut edges = vec![0f32; 10 * 2 * 4];
         let bad_index = vec![10i64; 20];
-        let err = edge_relu(&pp, &bad_index, 4, 10, 2, 0, 10, &mut edges, 1).unwrap_err();
+        let err = edge_relu(
+            &pp,
+            &bad_index,
+            EdgeRows {
+                width: 4,
+                n: 10,
+                k: 2,
+                start: 0,
+                stop: 10,
+            },
+            &mut edges,
+            1,
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("index must lie in [0, N = 10)"));
         let index = vec![0i64; 20];
-        let err = edge_relu(&pp, &index, 4, 10, 2, 0, 11, &mut edges, 1).unwrap_err();
+        let err = edge_relu(
+            &pp,
+            &index,
+            EdgeRows {
+                width: 4,
+                n: 10,
+                k: 2,
+                start: 0,
+                stop: 11,
+            },
+            &mut edges,
+            1,
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("stop"));
-        let err = edge_relu(&pp, &index, 4, 3, 2, 0, 10, &mut edges, 1).unwrap_err();
+        let err = edge_relu(
+            &pp,
+            &index,
+            EdgeRows {
+                width: 4,
+                n: 3,
+                k: 2,
+                start: 0,
+                stop: 10,
+            },
+            &mut edges,
+            1,
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("whole number of patches"));
         let mut out = vec![0f32; 40];
-        let err = edge_max(&edges, &pp, &[0.0; 3], 4, 10, 2, 0, 10, &mut out, 1).unwrap_err();
+        let err = edge_max(
+            &edges,
+            &pp,
+            &[0.0; 3],
+            EdgeRows {
+                width: 4,
+                n: 10,
+                k: 2,
+                start: 0,
+                stop: 10,
+            },
+            &mut out,
+            1,
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("bias"));
     }
 }

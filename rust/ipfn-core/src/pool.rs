@@ -130,15 +130,18 @@ mod tests {
                     })
                 })
                 .collect();
-            calls.into_iter().map(|c| c.join().unwrap()).collect::<Vec<_>>()
+            calls
+                .into_iter()
+                .map(|c| c.join().unwrap())
+                .collect::<Vec<_>>()
         });
         assert_eq!(both, vec![true, true]);
     }
 
     #[test]
     fn nested_serial_call_runs_inline() {
-        let outer = with_threads(1, || rayon::current_thread_index());
-        let nested = with_threads(1, || with_threads(1, || rayon::current_num_threads()));
+        let outer = with_threads(1, rayon::current_thread_index);
+        let nested = with_threads(1, || with_threads(1, rayon::current_num_threads));
         assert_eq!(outer, Some(0));
         assert_eq!(nested, 1);
     }

@@ -3,10 +3,8 @@
 //! Arrays are float32, or bfloat16 passed as their `int16` bit patterns (PyTorch:
 //! `tensor.view(torch.int16).numpy()`); all arrays of one call share the precision. The
 //! outputs are written in place (views of preallocated PyTorch buffers).
-use ipfn_core::edge::{self as core_edge, Bf16, Lane};
-use numpy::{
-    PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray2, PyUntypedArrayMethods,
-};
+use ipfn_core::edge::{self as core_edge, Bf16, EdgeRows, Lane};
+use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -52,14 +50,16 @@ fn rw_slice<'a, T: numpy::Element>(
     arr: &'a mut PyReadwriteArray2<'_, T>,
 ) -> PyResult<&'a mut [T]> {
     if !arr.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!("{name} must be C-contiguous")));
+        return Err(PyValueError::new_err(format!(
+            "{name} must be C-contiguous"
+        )));
     }
     arr.as_slice_mut()
         .map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous")))
 }
 
 fn width_of(per_point: &[usize]) -> PyResult<usize> {
-    if per_point[1] % 3 != 0 || per_point[1] == 0 {
+    if !per_point[1].is_multiple_of(3) || per_point[1] == 0 {
         return Err(PyValueError::new_err(format!(
             "per_point must have 3 F columns ([centre | neighbour | node]), got {}",
             per_point[1]
@@ -81,7 +81,14 @@ fn relu_typed<T: Lane>(
     edges: &mut [T],
     num_threads: i64,
 ) -> PyResult<()> {
-    py.detach(|| core_edge::edge_relu(pp, index, width, n, k, start, stop, edges, num_threads))
+    let rows = EdgeRows {
+        width,
+        n,
+        k,
+        start,
+        stop,
+    };
+    py.detach(|| core_edge::edge_relu(pp, index, rows, edges, num_threads))
         .map_err(to_py)
 }
 
@@ -94,6 +101,7 @@ fn relu_typed<T: Lane>(
 /// patches of ``n`` points).
 #[pyfunction]
 #[pyo3(signature = (per_point, index, n, start, stop, edges, num_threads=1))]
+#[allow(clippy::too_many_arguments)]
 fn edge_relu(
     py: Python<'_>,
     per_point: Ro2<'_>,
@@ -148,10 +156,15 @@ fn max_typed<T: Lane>(
     out: &mut [T],
     num_threads: i64,
 ) -> PyResult<()> {
-    py.detach(|| {
-        core_edge::edge_max(product, pp, bias, width, n, k, start, stop, out, num_threads)
-    })
-    .map_err(to_py)
+    let rows = EdgeRows {
+        width,
+        n,
+        k,
+        start,
+        stop,
+    };
+    py.detach(|| core_edge::edge_max(product, pp, bias, rows, out, num_threads))
+        .map_err(to_py)
 }
 
 /// edge_max(product (M, F), per_point (R, 3F), bias (F,), k, n, start, stop, out (R, F),
@@ -179,7 +192,11 @@ fn edge_max(
             let width = width_of(pp.shape())?;
             check_width("product", prod.shape()[1], width)?;
             check_width("out", o.shape()[1], width)?;
-            let (prod, pp, b) = (flat("product", &prod)?, flat("per_point", &pp)?, flat("bias", &b)?);
+            let (prod, pp, b) = (
+                flat("product", &prod)?,
+                flat("per_point", &pp)?,
+                flat("bias", &b)?,
+            );
             let o = rw_slice("out", &mut o)?;
             max_typed(py, prod, pp, b, width, n, k, start, stop, o, num_threads)
         }
