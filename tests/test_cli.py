@@ -318,6 +318,9 @@ def test_guard_option_reaches_denoise(tmp_path, fake, organized_pcd):
     out = tmp_path / "g.pcd"
     assert cli.main(["denoise", str(organized_pcd), str(out), "--guard", "1.5",
                      "--no-progress"]) == 0
-    assert fake.kwargs["guard"] == 1.5
+    assert fake.kwargs["guard"] == 1.5 and "noise" not in fake.kwargs
     assert cli.main(["denoise", str(organized_pcd), str(out), "--force", "--no-progress"]) == 0
     assert "guard" not in fake.kwargs
+    assert cli.main(["denoise", str(organized_pcd), str(out), "--force", "--guard", "1",
+                     "--noise", "0.002", "--no-progress"]) == 0
+    assert fake.kwargs["guard"] == 1.0 and fake.kwargs["noise"] == 0.002

@@ -89,3 +89,11 @@ def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     assert chamfer_distance(guarded, clean) < 0.5 * chamfer_distance(free, clean)
     with pytest.raises(ValueError, match="guard"):
         ipfn_fast.denoise(noisy, guard=0)
+    # A known noise level replaces the estimate.
+    sigma = 0.5 * estimate_noise(noisy) * unit_sphere(noisy).scale
+    given = ipfn_fast.denoise(noisy, precision="float32", guard=1.0, noise=sigma)
+    assert np.linalg.norm(given - noisy, axis=1).max() <= sigma * (1 + 1e-9)
+    with pytest.raises(ValueError, match="noise must be None or a positive number"):
+        ipfn_fast.denoise(noisy, guard=1.0, noise=-1.0)
+    with pytest.raises(ValueError, match="pass guard=c as well"):
+        ipfn_fast.denoise(noisy, noise=sigma)

@@ -254,6 +254,37 @@ def test_non_finite_rows_pass_through(tmp_path):
     assert np.isfinite(np.delete(got, [5, 700, 4000], axis=0)).all()
 
 
+def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkeypatch):
+    """guard in a tiled run: one noise estimate (planning sample) for every tile, so the cap
+    is the same whatever the tile size; an explicit noise replaces it."""
+    from ipfn_fast import noise as noise_mod
+
+    _, noisy = terrain(6000, seed=4)
+    src = tmp_path / "t.npy"
+    np.save(src, noisy)
+    estimates = []
+    real = noise_mod.estimate_noise
+    monkeypatch.setattr(noise_mod, "estimate_noise",
+                        lambda pts, **kw: estimates.append(len(pts)) or real(pts, **kw))
+    moves = {}
+    for tile_points in (1500, 3000):
+        out = tmp_path / f"g{tile_points}.npy"
+        report = denoise_file(src, out, tile_points=tile_points, guard=0.5, **OPTS)
+        assert report.tiles > 1
+        moves[tile_points] = np.linalg.norm(np.load(out) - noisy, axis=1)
+    assert estimates == [6000, 6000]  # once per run, on the (here: whole) planning sample
+    # The cap is the same in both runs and binds: many points sit exactly on it.
+    cap = max(m.max() for m in moves.values())
+    for m in moves.values():
+        assert m.max() == pytest.approx(cap, rel=1e-6)
+        assert (m > 0.99 * cap).mean() > 0.05
+    out = tmp_path / "given.npy"
+    denoise_file(src, out, tile_points=1500, guard=1.0, noise=0.01, **OPTS)
+    # (float64 rounding at UTM coordinates: about 1e-9 m)
+    assert np.linalg.norm(np.load(out) - noisy, axis=1).max() <= 0.01 + 1e-7
+    assert len(estimates) == 2  # an explicit noise needs no estimate
+
+
 class _Stop(Exception):
     pass
 

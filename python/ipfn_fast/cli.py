@@ -175,6 +175,7 @@ def _cmd_denoise(args) -> int:
                 precision=args.precision,
                 progress=not args.no_progress,
                 **({} if args.guard is None else {"guard": args.guard}),
+                **({} if args.noise is None else {"noise": args.noise}),
                 nan_policy="keep",
             ),
             dtype=np.float64,
@@ -221,6 +222,8 @@ def _denoise_tiled(args, src: Path, out: Path, device, outlier_spec) -> int:
                "niters": args.niters, "device": device, "precision": args.precision}
     if args.guard is not None:
         options["guard"] = args.guard
+    if args.noise is not None:
+        options["noise"] = args.noise
     if outlier_spec is not None:
         options["outliers"] = outlier_spec
     try:
@@ -410,6 +413,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--guard", type=float, default=None, metavar="C",
                    help="move no point farther than C x the estimated noise (e.g. 1.5; for "
                         "very clean scans)")
+    d.add_argument("--noise", type=float, default=None, metavar="SIGMA",
+                   help="with --guard: the noise std in the units of the points (e.g. the "
+                        "sensor's), instead of the estimate")
     d.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
                    help="network precision; auto = bfloat16 where the CPU/GPU computes it "
                         "natively (AMX, AVX512-BF16, tensor cores), else float32")

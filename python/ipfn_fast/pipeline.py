@@ -354,7 +354,7 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
             fast: bool = True, precision: str = "auto", outliers: Any = None,
             return_mask: bool = False, guard: float | None = None,
-            normalization: Normalization | None = None):
+            noise: float | None = None, normalization: Normalization | None = None):
     """Denoise a point cloud with IterativePFN and generalized patch stitching.
 
     The cloud is normalised to the unit sphere (in float64), covered by
@@ -413,6 +413,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             evaluation meshes from 7.8 to 5.5 (Poisson-disk) and from 13.0 to 2.0 (scan
             lines), against 0.6 for the input itself (README, "Do no harm"). Costs one
             noise estimate.
+        noise: with ``guard``: the cloud's noise std in the units of the points (e.g. a
+            sensor's specification), instead of the estimate. A tiled run
+            (:func:`ipfn_fast.denoise_file`) passes one estimate for the whole cloud, so that
+            the cap does not depend on the tiling.
         normalization: None (each iteration normalises the cloud to its own unit sphere),
             or the :class:`Normalization` to use instead: a tile of a larger cloud passes the
             whole cloud's, so that a model without ``patch_radius`` sees its patches as in an
@@ -432,6 +436,12 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                                   and not isinstance(guard, bool) and math.isfinite(guard)
                                   and guard > 0):
         raise ValueError(f"guard must be None or a positive number, got {guard!r}")
+    if noise is not None and not (isinstance(noise, (int, float, np.integer, np.floating))
+                                  and not isinstance(noise, bool) and math.isfinite(noise)
+                                  and noise > 0):
+        raise ValueError(f"noise must be None or a positive number, got {noise!r}")
+    if noise is not None and guard is None:
+        raise ValueError("noise is the guard's reference: pass guard=c as well")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
                          f"got {precision!r}")
@@ -495,7 +505,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     if guard is not None:
         from ipfn_fast.noise import estimate_noise
 
-        max_move = float(guard) * estimate_noise(work) * unit_sphere(work).scale
+        sigma = (float(noise) if noise is not None
+                 else estimate_noise(work) * unit_sphere(work).scale)
+        max_move = float(guard) * sigma
     for _ in range(int(niters)):
         if normalization is None:
             unit, norm = normalize(work)

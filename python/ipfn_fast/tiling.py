@@ -72,7 +72,8 @@ _RESULT = np.dtype([("index", "<i8"), ("xyz", "<f8", (3,))])
 
 # denoise() options a file run takes, and those that do not change the result.
 _FILE_OPTIONS = ("model", "patch_size", "seed_k", "niters", "device", "batch_size",
-                 "num_threads", "weight_support", "fast", "precision", "outliers", "guard")
+                 "num_threads", "weight_support", "fast", "precision", "outliers", "guard",
+                 "noise")
 _NOT_IN_RESULT = ("device", "batch_size", "num_threads")
 
 
@@ -400,9 +401,11 @@ def _free_space_check(work: Path, dst: Path, need_work: int, need_out: int) -> N
 
 
 def _plan(stream: CloudStream, tile_points: int, patch_size: int, niters: int,
-          num_threads: int) -> tuple[TileLayout, int, float, np.ndarray]:
+          num_threads: int, want_noise: bool = False
+          ) -> tuple[TileLayout, int, float, np.ndarray, float | None]:
     """Pass 1: (layout, finite points, estimated halo copies per finite point, bounding-box
-    midpoint of the finite points)."""
+    midpoint of the finite points, and with ``want_noise`` the noise std estimated on the
+    planning sample, in input units)."""
     n = stream.count
     target = int(min(_SAMPLE_MAX, n, max(50_000, 32 * n // max(1, patch_size))))
     stride = max(1, n // max(1, target))
@@ -427,7 +430,15 @@ def _plan(stream: CloudStream, tile_points: int, patch_size: int, niters: int,
                                  niters, num_threads)
     core = layout.assign(sample)
     halo_rows, _ = layout.halo_members(sample, core)
-    return layout, finite_count, len(halo_rows) / max(1, len(sample)), (lo + hi) / 2.0
+    noise = None
+    if want_noise:
+        from ipfn_fast.geometry import unit_sphere
+        from ipfn_fast.noise import estimate_noise
+
+        # One estimate for the whole cloud (the sample depends only on the file), so that
+        # the guard's cap is the same in every tile and for every tile size.
+        noise = estimate_noise(sample, num_threads=num_threads) * unit_sphere(sample).scale
+    return layout, finite_count, len(halo_rows) / max(1, len(sample)), (lo + hi) / 2.0, noise
 
 
 def _bucket(stream: CloudStream, layout: TileLayout, work: Path, center: np.ndarray) -> None:
@@ -581,8 +592,9 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
             unchanged in place.
         **denoise_options: :func:`ipfn_fast.denoise` keywords: model, patch_size, seed_k,
             niters, device, batch_size, num_threads, weight_support, fast, precision,
-            outliers (a spec: found per tile, halo included), guard (its noise estimate is
-            per tile in a tiled run).
+            outliers (a spec: found per tile, halo included), guard and noise (a tiled run
+            estimates the noise once, on the planning sample of the whole cloud, unless
+            ``noise`` is given: the cap is the same in every tile).
 
     Returns:
         a :class:`DenoiseFileReport`.
@@ -646,16 +658,21 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         layout = TileLayout.from_json(manifest["layout"])
         finite_count = int(manifest["finite"])
         center = np.asarray(manifest["center"])
+        noise = manifest.get("noise")
     else:
-        layout, finite_count, halo_share, center = _plan(stream, int(tile_points), patch_size, niters,
-                                                 int(options.get("num_threads", -1)))
+        want_noise = options.get("guard") is not None and options.get("noise") is None
+        layout, finite_count, halo_share, center, noise = _plan(
+            stream, int(tile_points), patch_size, niters, int(options.get("num_threads", -1)),
+            want_noise)
         work_bytes = int(finite_count * (_BUCKET.itemsize * (1 + halo_share) + _RESULT.itemsize))
         _free_space_check(work, dst, work_bytes, src.stat().st_size)
         work.mkdir(parents=True)
         (work / "results").mkdir()
         with atomic_write(manifest_path, binary=False) as fh:
             json.dump({"job": key, "layout": layout.to_json(), "finite": finite_count,
-                       "halo_share": halo_share, "center": center.tolist()}, fh)
+                       "halo_share": halo_share, "center": center.tolist(), "noise": noise}, fh)
+    if noise is not None:  # the whole cloud's estimate, for every tile's guard
+        options = {**options, "noise": float(noise)}
     if not (work / "normalization.json").exists():
         _bucket(stream, layout, work, center)
     todo = [t for t in range(layout.num_tiles) if not _tile_paths(work, t)[2].exists()]
