@@ -14,7 +14,8 @@ Columns: seconds and points/s of the whole call; ``pre/post`` = the share of the
 outside :func:`ipfn_fast.pipeline.filter_patches` (normalisation, FPS seeds, kNN patches,
 weights, argmax stitching); ``floor`` = the network's FLOPs (graphs' distance products
 included, counted analytically) over the matmul rate measured here on all cores in that
-precision; ``of floor`` = floor / time in the network.
+precision (the graphs' distance products at the float32 rate: they stay float32); ``of
+floor`` = floor / time in the network.
 """
 
 from __future__ import annotations
@@ -34,22 +35,22 @@ from ipfn_fast.noise import add_noise
 from ipfn_fast.sampling import poisson_disk_sample
 
 
-def network_flops(config, num_points: int) -> float:
-    """FLOPs (multiply-add = 2) of one fused forward on one patch, graphs' distances included."""
-    n, k, total = num_points, config.k, 0.0
-
-    def edgeconv(f_in: int, f_out: int, graph_dim: int) -> float:
-        return (2 * n * n * graph_dim  # kNN distance products
-                + 2 * n * f_in * 3 * f_out  # per-point matmul: centre, neighbour, node terms
-                + 2 * n * k * f_out * f_out)  # second edge Linear on every edge
-
+def network_flops(config, num_points: int) -> tuple[float, float]:
+    """FLOPs (multiply-add = 2) of one fused forward on one patch: ``(graphs, layers)``, the
+    kNN distance products (always float32) and the layers' matmuls (the network's dtype)."""
+    n, k = num_points, config.k
+    graphs = layers = 0.0
     for _ in range(config.num_modules):
         widths = (3, *config.encoder_widths)
-        total += sum(edgeconv(a, b, a) for a, b in itertools.pairwise(widths))
-        total += edgeconv(sum(config.encoder_widths), config.embed_dim, config.encoder_widths[-1])
+        convs = [*itertools.pairwise(widths)]
+        convs.append((sum(config.encoder_widths), config.embed_dim))
+        graph_dims = [*widths[:-1], config.encoder_widths[-1]]
+        for (f_in, f_out), dim in zip(convs, graph_dims, strict=True):
+            graphs += 2 * n * n * dim
+            layers += 2 * n * f_in * 3 * f_out + 2 * n * k * f_out * f_out
         sizes = (config.embed_dim, *config.decoder_widths, 3)
-        total += sum(2 * n * a * b for a, b in itertools.pairwise(sizes))
-    return total
+        layers += sum(2 * n * a * b for a, b in itertools.pairwise(sizes))
+    return graphs, layers
 
 
 def matmul_rate(dtype: torch.dtype, threads: int) -> float:
@@ -73,10 +74,10 @@ def matmul_rate(dtype: torch.dtype, threads: int) -> float:
             start = time.perf_counter()
             list(pool.map(run, [20] * threads))
             best.append(time.perf_counter() - start)
-    return threads * 20 * flops / statistics.median(best) / 1e9
+    return threads * 20 * flops / min(best) / 1e9  # the best of 5: the machine's rate
 
 
-def stitch_vs_numpy(n: int, repeats: int = 7) -> tuple[float, float]:
+def stitch_vs_numpy(n: int, repeats: int = 101) -> tuple[float, float]:
     """(ours, numpy maximum.at scatter + gather) seconds for one argmax stitch of n points."""
     rng = np.random.default_rng(0)
     pts = rng.standard_normal((n, 3)).astype(np.float32)
@@ -97,17 +98,16 @@ def stitch_vs_numpy(n: int, repeats: int = 7) -> tuple[float, float]:
         out[covered] = vals.reshape(-1, 3)[first[covered]]
         return out
 
-    def median(fn) -> float:
-        fn()
-        runs = []
-        for _ in range(repeats):
+    ours = lambda: ipfn_fast.stitch(idx, w, vals, n)
+    np.testing.assert_array_equal(ours()[0], scatter())
+    # Alternate the two within each repeat, so that a shared machine's load hits both alike.
+    times: tuple[list[float], list[float]] = ([], [])
+    for _ in range(repeats):
+        for fn, runs in zip((ours, scatter), times, strict=True):
             start = time.perf_counter()
             fn()
             runs.append(time.perf_counter() - start)
-        return statistics.median(runs)
-
-    np.testing.assert_array_equal(ipfn_fast.stitch(idx, w, vals, n)[0], scatter())
-    return median(lambda: ipfn_fast.stitch(idx, w, vals, n)), median(scatter)
+    return statistics.median(times[0]), statistics.median(times[1])
 
 
 def main() -> int:
@@ -123,15 +123,19 @@ def main() -> int:
     clean = poisson_disk_sample(np.asarray(mesh.vertices), np.asarray(mesh.faces), args.points)
     noisy = add_noise(clean, "gaussian", 0.01, seed=1)
     options = {} if args.seed_k is None else {"seed_k": args.seed_k}
-    seed_k = options.get("seed_k", 6)
+    seed_k = options.get("seed_k", pipeline.DEFAULT_SEED_K)
 
+    # Stitching first: after the denoise runs, PyTorch's idle OpenMP threads may still spin.
+    ours, numpy_time = stitch_vs_numpy(args.points)
     inside = [0.0]
+    patches = [0]
     filter_patches = pipeline.filter_patches
 
-    def timed_filter(*a, **kw):
+    def timed_filter(network, unit, plan, *a, **kw):
+        patches[0] = plan.indices.shape[0]
         start = time.perf_counter()
         try:
-            return filter_patches(*a, **kw)
+            return filter_patches(network, unit, plan, *a, **kw)
         finally:
             inside[0] += time.perf_counter() - start
 
@@ -160,18 +164,16 @@ def main() -> int:
                 ipfn_fast.denoise(noisy, model, precision=precision, **options)
                 runs.append((time.perf_counter() - start, inside[0]))
                 print(f"  {preset} {precision}: {runs[-1][0]:.1f} s", flush=True)
-        patches = int(seed_k * args.points // 1000)
-        flops = network_flops(config, 1000) * patches
+        graph_flops, layer_flops = network_flops(config, 1000)
         for precision, runs in times.items():
             total = statistics.median(r[0] for r in runs)
             net = statistics.median(r[1] for r in runs)
-            dtype = pipeline.resolve_precision(precision, "cpu")
-            floor = flops / (rates[str(dtype).replace("torch.", "")] * 1e9)
-            rows.append((preset, precision, str(dtype).replace("torch.", ""), total,
-                         args.points / total, (total - net) / total, floor, floor / net,
-                         flops / patches / 1e9))
-    ours, numpy_time = stitch_vs_numpy(args.points)
-    print(f"\n{args.points // 1000}K points, seed_k {seed_k:g} ({patches} patches of 1000), "
+            ran = str(pipeline.resolve_precision(precision, "cpu")).replace("torch.", "")
+            floor = patches[0] * (graph_flops / rates["float32"] + layer_flops / rates[ran]) / 1e9
+            rows.append((preset, precision, ran, total, args.points / total,
+                         (total - net) / total, floor, floor / net,
+                         (graph_flops + layer_flops) / 1e9))
+    print(f"\n{args.points // 1000}K points, seed_k {seed_k:g} ({patches[0]} patches of 1000), "
           f"medians of {args.rounds} (lite) / {args.paper_rounds} (paper) rounds\n")
     print("| preset | precision | runs as | seconds | points/s | pre/post | GFLOP/patch | "
           "floor (s) | of floor |")

@@ -66,7 +66,7 @@ def network_on_patches(model, unit, plan):
         return model(patches, reference=True).numpy() * scales[:, None, None] + seeds
 
 
-def oracle(points, model, patch_size=PATCH, seed_k=6, support=1.0 / 3.0):
+def oracle(points, model, patch_size=PATCH, seed_k=pipeline.DEFAULT_SEED_K, support=1.0 / 3.0):
     """denoise from the naive reference steps: normalise -> naive FPS seeds (+ coverage
     seeds of the pipeline's plan) -> naive kNN patches -> network -> naive weights ->
     naive argmax -> restore."""
@@ -118,9 +118,9 @@ def test_pipeline_matches_the_oracles(cloud, model):
     """denoise == normalise -> FPS seeds -> kNN patches -> network -> weights -> argmax,
     each step checked against the naive reference implementations."""
     unit, norm = pipeline.normalize(cloud)
-    plan = pipeline.plan_patches(unit, PATCH, 6)
+    plan = pipeline.plan_patches(unit, PATCH, pipeline.DEFAULT_SEED_K)
     n = len(cloud)
-    num_seeds = (6 * n) // PATCH
+    num_seeds = (pipeline.DEFAULT_SEED_K * n) // PATCH
     np.testing.assert_array_equal(plan.seeds[:num_seeds],
                                   _reference.farthest_point_sampling_naive(unit, num_seeds, 0))
     assert plan.num_fps_seeds == num_seeds

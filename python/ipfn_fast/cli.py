@@ -169,7 +169,7 @@ def _cmd_denoise(args) -> int:
                 smooth,
                 model=model,
                 patch_size=args.patch_size,
-                seed_k=args.seed_k,
+                **({} if args.seed_k is None else {"seed_k": args.seed_k}),
                 niters=args.niters,
                 device=device,
                 precision=args.precision,
@@ -218,8 +218,10 @@ def _denoise_tiled(args, src: Path, out: Path, device, outlier_spec) -> int:
                        "outliers in place, unchanged (pass a --tile-points above the cloud's "
                        "size to drop or classify them)")
     work = Path(args.work_dir) if args.work_dir else out.with_name(out.name + ".ipfn-work")
-    options = {"model": args.weights, "patch_size": args.patch_size, "seed_k": args.seed_k,
+    options = {"model": args.weights, "patch_size": args.patch_size,
                "niters": args.niters, "device": device, "precision": args.precision}
+    if args.seed_k is not None:
+        options["seed_k"] = args.seed_k
     if args.guard is not None:
         options["guard"] = args.guard
     if args.noise is not None:
@@ -408,7 +410,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --example: also write the bundled noisy input to NOISY")
     d.add_argument("--niters", type=int, default=1, help="outer iterations (default 1)")
     d.add_argument("--patch-size", type=int, default=1000, help="points per patch (default 1000)")
-    d.add_argument("--seed-k", type=int, default=6, help="patch seeds factor (default 6)")
+    d.add_argument("--seed-k", type=float, default=None,
+                   help="patch oversampling: each point lies in about this many patches "
+                        "(default 4; the paper's 6 is 1.5x slower for <1 %% lower CD)")
     d.add_argument("--device", default=None, help="torch device, e.g. cuda (default: auto)")
     d.add_argument("--guard", type=float, default=None, metavar="C",
                    help="move no point farther than C x the estimated noise (e.g. 1.5; for "

@@ -49,6 +49,10 @@ __all__ = [
     "stitch_patches",
 ]
 
+#: Default patch oversampling (``seed_k``) of :func:`denoise`: chosen by the quality/time
+#: table of the development split (README, "Speed against quality"); the paper used 6.
+DEFAULT_SEED_K = 4
+
 PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
 
 
@@ -94,7 +98,7 @@ class PatchPlan:
         return int(self.indices.shape[1])
 
 
-def plan_patches(unit: np.ndarray, patch_size: int = 1000, seed_k: float = 6,
+def plan_patches(unit: np.ndarray, patch_size: int = 1000, seed_k: float = DEFAULT_SEED_K,
                  num_threads: int = -1) -> PatchPlan:
     """FPS seeds, kNN patches, and extra seeds until every point lies in some patch.
 
@@ -348,7 +352,7 @@ def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int
     return union[keep]
 
 
-def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: float = 6,
+def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: float = DEFAULT_SEED_K,
             niters: int = 1, stitching: bool = True, device: str | torch.device | None = None,
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
@@ -375,7 +379,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             :class:`~ipfn_fast.nn.fast.FastIterativePFN`.
         patch_size: P, points per patch (1000 in the paper, 100 for Kinect scans). Clouds of
             at most P points are one patch.
-        seed_k: patch oversampling factor (6).
+        seed_k: patch oversampling factor: every point lies in about ``seed_k`` patches
+            (default 4; the paper's 6 costs 1.5x the time for a 0.3-0.9 % lower mean CD on
+            the development split, README "Speed against quality").
         niters: external iterations: rerun the whole pipeline on its own output.
         stitching: False = the paper's ablation: filter all patches, then FPS-downsample the
             union of all outputs back to N points. Row i is then *not* point i.

@@ -37,6 +37,12 @@ pub const DIRECT_MAX_POINTS: usize = 1 << 22;
 /// 6M memberships: ~96 ms with one part, ~117-132 ms with two).
 const MIN_PART: usize = 1 << 23;
 
+/// Points whose key array (8 bytes each, 1 MiB) fits one core's L2 cache.
+const L2_POINTS: usize = 1 << 17;
+
+/// Memberships per part of the direct path when the key array fits L2 (at least).
+const MIN_SMALL_PART: usize = 1 << 16;
+
 /// Order-preserving map of a non-NaN f32 onto u32.
 #[inline(always)]
 fn ordered_bits(w: f32) -> u32 {
@@ -218,6 +224,14 @@ fn direct(
     min_part: usize,
 ) -> Result<(Vec<f32>, Vec<i64>)> {
     let total = idx.len();
+    // Key arrays that fit a core's L2 (up to L2_POINTS points) are cheap to duplicate and
+    // merge, so small clouds split the scan over every thread; larger ones need
+    // `min_part` memberships per part to pay for the extra arrays (see MIN_PART).
+    let min_part = if n <= L2_POINTS {
+        min_part.min(MIN_SMALL_PART)
+    } else {
+        min_part
+    };
     let parts = (total / min_part).clamp(1, rayon::current_num_threads());
     let part = total.div_ceil(parts);
     let last = n as u64 - 1;
