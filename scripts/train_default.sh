@@ -7,9 +7,11 @@
 #   validation (ReduceLROnPlateau and the best checkpoint): VAL_MESHES
 #   training: every other mesh of the folder
 # Run v3 (the v0.1 unit-sphere normalisation, noise 0-3 %, four sampling patterns, bf16
-# autocast) starts from the v0.1 lite weights: INIT_FROM=<v0.1 default.safetensors> for a new
-# run (ignored once the run folder has a checkpoint). Run v2 (patch-radius normalisation,
-# PATCH_RADIUS=0.25 RUN_DIR=runs/v2) did not converge on two cores (model card).
+# autocast, each patch's loss divided by its input noise energy: --loss-balance noise)
+# starts from the v0.1 lite weights: INIT_FROM=<v0.1 default.safetensors> for a new run
+# (ignored once the run folder has a checkpoint). Without the balance (runs v2, with a
+# patch radius, and v3_plain) the validation score got worse than v0.1's: low-noise
+# patches weighed ~1/600 of 2.5 % ones in the plain mean and taught nothing (model card).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data/meshes}
@@ -21,4 +23,5 @@ exec python3 -m ipfn_fast.train \
   ${INIT_FROM:+--init-from "$INIT_FROM"} \
   --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-1e-4}" --patience "${PATIENCE:-3}" \
   --precision "${PRECISION:-auto}" --val-every "${VAL_EVERY:-100}" --hours "${HOURS:-2.5}" \
+  --loss-balance "${LOSS_BALANCE:-noise}" \
   --no-progress "$@"

@@ -60,6 +60,27 @@ def test_loss_is_zero_on_the_clean_surface_and_positive_off_it():
     assert float(loss) == pytest.approx(3 * 0.05**2, rel=1e-5)
 
 
+def test_noise_balance_gives_low_noise_patches_a_say():
+    """loss_balance="noise": each patch's loss over its input noise energy (floored)."""
+    from ipfn_fast.train.loss import noise_balance
+
+    factors = noise_balance(np.array([0.0, 0.001, 0.01, 0.025]), floor=0.002)
+    np.testing.assert_allclose(factors, 1e-4 / (np.array([0, 1e-6, 1e-4, 6.25e-4]) + 4e-6))
+    g = np.random.default_rng(5)
+    clean = torch.from_numpy(g.normal(size=(2, 30, 3)).astype(np.float32))
+    weights = torch.full((2, 20), 1 / 20)
+    off = [clean[:, :20] + 0.05]
+    plain, _ = T.adaptive_loss(off, clean[:, :20], clean, weights, np.zeros(2),
+                               np.random.default_rng(1))
+    balanced, _ = T.adaptive_loss(off, clean[:, :20], clean, weights, np.zeros(2),
+                                  np.random.default_rng(1), balance=np.array([2.0, 4.0]))
+    assert float(balanced) == pytest.approx(3.0 * float(plain), rel=1e-5)  # mean of 2x, 4x
+    with pytest.raises(ValueError, match="loss_balance"):
+        T.TrainConfig(loss_balance="yes")
+    trainer_config = T.TrainConfig(loss_balance="noise")
+    assert T.TrainConfig.from_dict(trainer_config.to_dict()).loss_balance == "noise"
+
+
 def test_clean_input_has_the_identity_as_its_target():
     """sigma0 = 0 (a clean training patch): every adaptive target is the input itself, so any
     displacement is penalised and leaving the patch alone costs nothing."""
@@ -141,9 +162,11 @@ def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
         assert torch.equal(trainer.model(noisy), noisy)
 
 
-def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path):
+@pytest.mark.parametrize("balance", ["none", "noise"])
+def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path, balance):
     torch.set_num_threads(1)
-    trainer = _trainer(tiny_mesh, tmp_path, identity_start=False, clean_share=0.0)
+    trainer = _trainer(tiny_mesh, tmp_path, identity_start=False, clean_share=0.0,
+                       loss_balance=balance)
     losses = [trainer.train_step()[0] for _ in range(40)]
     assert np.mean(losses[-8:]) < 0.7 * np.mean(losses[:8])
 

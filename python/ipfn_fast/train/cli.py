@@ -42,6 +42,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--patience", type=int, default=10,
                         help="ReduceLROnPlateau patience, in validations")
     parser.add_argument("--loss", choices=["adaptive", "fixed"], default="adaptive")
+    parser.add_argument("--loss-balance", choices=["none", "noise"], default="none",
+                        help="noise: divide each patch's loss by its input noise energy, so "
+                             "that low-noise and clean patches are learnt too (none: paper)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -96,7 +99,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     weights = TrainConfig().sampling_weights
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
                                plateau_patience=args.patience, precision=args.precision,
-                               loss=args.loss, val_every=args.val_every,
+                               loss=args.loss, loss_balance=args.loss_balance,
+                               val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})

@@ -36,6 +36,11 @@ class TrainConfig:
         sampling_weights: relative frequency of each pattern of :data:`SAMPLINGS`.
         scale_range: random scale augmentation.
         loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
+        loss_balance: "none" (the paper's mean over patches) or "noise": each patch's loss
+            divided by its input noise energy (``sigma0^2 + balance_floor^2``, see
+            :func:`ipfn_fast.train.loss.noise_balance`), so that low-noise and clean
+            patches are learnt too.
+        balance_floor: noise std (network units) below which patches weigh the same.
         precision: "float32", "bfloat16" (autocast of the network's matmuls; positions,
             graph distances and the loss stay float32) or "auto" (bf16 where the CPU has
             AMX or AVX512-BF16, or on a CUDA GPU with bf16, else float32).
@@ -63,6 +68,8 @@ class TrainConfig:
         "poisson": 0.45, "uniform": 0.15, "uneven": 0.15, "scanline": 0.25})
     scale_range: tuple[float, float] = (0.8, 1.2)
     loss: str = "adaptive"
+    loss_balance: str = "none"
+    balance_floor: float = 0.002
     precision: str = "auto"
     patches_per_cloud: int = 32
     streams: int = 4
@@ -79,6 +86,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.loss not in ("adaptive", "fixed"):
             raise ValueError(f"loss must be 'adaptive' or 'fixed', got {self.loss!r}")
+        if self.loss_balance not in ("none", "noise"):
+            raise ValueError(f"loss_balance must be 'none' or 'noise', got {self.loss_balance!r}")
+        if not self.balance_floor > 0:
+            raise ValueError(f"balance_floor must be > 0, got {self.balance_floor!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, "
                              f"got {self.precision!r}")

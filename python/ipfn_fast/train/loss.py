@@ -5,7 +5,21 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["adaptive_loss", "target_sigmas"]
+__all__ = ["adaptive_loss", "noise_balance", "target_sigmas"]
+
+
+def noise_balance(sigma0: np.ndarray, floor: float, reference: float = 0.01) -> np.ndarray:
+    """Per-patch loss factors ``reference^2 / (sigma0^2 + floor^2)`` (``(B,)``).
+
+    A patch's loss is about its residual noise squared, so with plain means a 2.5 % patch
+    counts ~600x more than a 0.1 % one and clean patches teach almost nothing: the network
+    never learns to leave low-noise surfaces alone. Dividing by the input's noise energy
+    (floored, so that clean patches stay finite: their loss is the network's own moves,
+    measured against ``floor``) gives every noise level a comparable say; ``reference``
+    keeps the loss at the size of a 1 %-noise patch's (so learning rates keep their meaning).
+    """
+    sigma0 = np.asarray(sigma0, dtype=np.float64)
+    return reference**2 / (sigma0**2 + float(floor) ** 2)
 
 
 def target_sigmas(sigma0: np.ndarray, num_modules: int, loss: str = "adaptive") -> list[np.ndarray]:
@@ -37,7 +51,8 @@ def _nearest_in_batch(queries: torch.Tensor, targets: torch.Tensor) -> torch.Ten
 
 def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch.Tensor,
                   weights: torch.Tensor, sigma0: np.ndarray, rng: np.random.Generator,
-                  loss: str = "adaptive") -> tuple[torch.Tensor, list[float]]:
+                  loss: str = "adaptive", balance: np.ndarray | None = None
+                  ) -> tuple[torch.Tensor, list[float]]:
     r"""Loss with adaptive ground truth, :math:`L_a = \sum_t L^{(t)}` (SPEC section 4).
 
     :math:`L^{(t)} = \sum_i w_i \| d_i^{(t)} - (NN(x_i^{(t-1)}, Y^{(t)}) - x_i^{(t-1)}) \|^2`
@@ -53,6 +68,8 @@ def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch
         sigma0: ``(B,)`` input noise std of every patch (network units).
         rng: source of the target noise :math:`\xi`.
         loss: "adaptive" or "fixed" (:math:`L_b`: Y at every t).
+        balance: optional ``(B,)`` factor of each patch's loss (:func:`noise_balance`);
+            None = the paper's plain mean.
 
     Returns:
         The scalar loss and the per-module values (floats).
@@ -60,6 +77,8 @@ def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch
     sigmas = target_sigmas(np.asarray(sigma0, dtype=np.float64), len(outputs), loss)
     previous = noisy
     total = noisy.new_zeros((), dtype=torch.float32)
+    factor = (None if balance is None else
+              torch.from_numpy(np.asarray(balance, dtype=np.float32)).to(noisy.device))
     per_module = []
     for x_t, sigma_t in zip(outputs, sigmas):
         x_t = x_t.float()
@@ -71,7 +90,8 @@ def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch
         else:
             target = clean
         matched = _nearest_in_batch(previous, target)
-        module_loss = (weights * (x_t - matched).pow(2).sum(-1)).sum(-1).mean()
+        per_patch = (weights * (x_t - matched).pow(2).sum(-1)).sum(-1)
+        module_loss = (per_patch if factor is None else per_patch * factor).mean()
         total = total + module_loss
         per_module.append(float(module_loss.detach()))
         previous = x_t

@@ -23,7 +23,7 @@ from ipfn_fast.train.checkpoint import (
 )
 from ipfn_fast.train.config import TrainConfig
 from ipfn_fast.train.data import RNG_TARGET, RNG_VAL, CloudBank, PatchSampler, rng_for
-from ipfn_fast.train.loss import adaptive_loss
+from ipfn_fast.train.loss import adaptive_loss, noise_balance
 
 __all__ = ["Trainer", "bf16_supported", "resolve_precision"]
 
@@ -85,7 +85,10 @@ class Trainer:
         with self._autocast():
             outputs = self.model(noisy, return_all=True)
         rng = rng_for(self.config.seed, RNG_TARGET, self.step)
-        loss, per_module = adaptive_loss(outputs, noisy, clean, weights, sigma0, rng, self.config.loss)
+        balance = (noise_balance(sigma0, self.config.balance_floor)
+                   if self.config.loss_balance == "noise" else None)
+        loss, per_module = adaptive_loss(outputs, noisy, clean, weights, sigma0, rng,
+                                         self.config.loss, balance)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
