@@ -9,11 +9,15 @@ For each size N a procedural terrain (a smooth height field with 5 cm Gaussian n
 constant density of 25 points/m^2, UTM-like offsets, rows in random spatial order: the worst
 case for putting results back in row order) is generated chunk by chunk straight into a file
 (never whole in memory), then ``ipfn_fast.denoise_file`` runs on it in a child process with
-the same tile size for every N. The table gives the child's peak RSS (``wait4``'s ru_maxrss:
-resident memory, file pages mapped included) and its throughput.
+the same tile size for every N. The table gives the child's peak RSS (the high-water mark
+``VmHWM`` of its own address space, which it reads from ``/proc/self/status`` as it ends:
+resident memory, file pages mapped included) and its throughput. Not ``wait4``'s
+ru_maxrss: Linux carries the spawning process's peak across ``vfork`` + ``exec`` into it,
+and this parent's peak is the whole input file, memory-mapped while it was generated (at
+100M points ru_maxrss read 2,899 MB while the child never held more than 930 MB).
 
 ``--network default`` runs the shipped weights: this is the real job, but at this machine's
-network speed (issue 11, about 2.5K points/s on 2 cores) only 1M points fit a session.
+network speed (about 13K points/s on 2 cores) 10M points take about 15 minutes.
 ``--network tiny`` runs a network of one IterationModule with k = 8 and widths of 8 (random
 weights, zero displacement at start, patch_radius set): every other step is the real one
 (planning pass, bucketing, FPS, kNN patches, the network call, stitching, result files, the
@@ -88,6 +92,21 @@ def child(src: str, dst: str, tile_points: int, weights: str | None, seed_k: flo
     report = denoise_file(src, dst, tile_points=tile_points, model=weights, seed_k=seed_k,
                           force=True)
     print(f"TILES {report.tiles}")
+    print(f"PEAK_KB {peak_rss_kb()}")
+
+
+def peak_rss_kb() -> int:
+    """This process's own peak resident memory (VmHWM, kB; ru_maxrss where /proc is absent)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def surface_error(xyz: np.ndarray) -> np.ndarray:
@@ -178,13 +197,13 @@ def main() -> None:
             proc = subprocess.Popen([sys.executable, __file__, "--child", str(src), str(dst),
                                      str(args.tile_points), weights, str(args.seed_k)], stdout=subprocess.PIPE,
                                     text=True)
-            _, status, usage = os.wait4(proc.pid, 0)
+            _, status, _ = os.wait4(proc.pid, 0)
             seconds = time.perf_counter() - t0
             out = proc.stdout.read()
             if status != 0:
                 raise SystemExit(f"child failed for N={size}: status {status}\n{out}")
             tiles = int(out.split("TILES")[1].split()[0])
-            rss_mb = usage.ru_maxrss / 1024.0
+            rss_mb = int(out.split("PEAK_KB")[1].split()[0]) / 1024.0
             rows.append((size, tiles, seconds, size / seconds, rss_mb, gen))
             print(f"N={size:,}: {tiles} tiles, {seconds:.1f} s, {size / seconds:,.0f} points/s, "
                   f"peak RSS {rss_mb:,.0f} MB (input written in {gen:.1f} s)", flush=True)

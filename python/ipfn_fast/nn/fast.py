@@ -18,7 +18,8 @@ Every transformation here is exact algebra (up to float rounding) on an eval-mod
    (``_core.edge_relu``: gather + add + ReLU; ``_core.edge_max``: max over k + bias + ReLU
    + node add), one pass each, bit-identical to the PyTorch ops they replace (float32 and
    bf16). As PyTorch ops they were four to six passes of 32-512-byte row copies and took
-   3-4x the matmul's time in bf16 (lite: 145 -> 44 ms per patch on one core).
+   3-4x the matmul's time in bf16 (lite, alternating both on one core: 1.85x faster in
+   bf16, 1.55x in float32; README "End to end").
 
 The kNN graphs are those of :func:`ipfn_fast.nn.layers.knn_graph`, computed on the fast
 path's own features; on generic inputs they are the reference's graphs (a near-tie at the
