@@ -126,7 +126,10 @@ def main() -> int:
     seed_k = options.get("seed_k", pipeline.DEFAULT_SEED_K)
 
     # Stitching first: after the denoise runs, PyTorch's idle OpenMP threads may still spin.
-    ours, numpy_time = stitch_vs_numpy(args.points)
+    # Three rounds of 101 alternating repeats; the round with the median ratio is reported.
+    stitch_rounds = sorted((stitch_vs_numpy(args.points) for _ in range(3)),
+                           key=lambda r: r[1] / r[0])
+    ours, numpy_time = stitch_rounds[1]
     inside = [0.0]
     patches = [0]
     filter_patches = pipeline.filter_patches
@@ -183,7 +186,8 @@ def main() -> int:
               f"{gflop:.2f} | {floor:.2f} | {of_floor:.0%} |")
     print(f"\nargmax stitching at {args.points // 1000}K points: ours {ours * 1e3:.2f} ms, "
           f"numpy maximum.at scatter + gather {numpy_time * 1e3:.2f} ms: "
-          f"{numpy_time / ours:.2f}x")
+          f"{numpy_time / ours:.2f}x (median of 3 rounds: "
+          f"{', '.join(f'{b / a:.2f}x' for a, b in stitch_rounds)})")
     return 0
 
 

@@ -156,6 +156,31 @@ def compare(n: int, tile_points: int, seed_k: float, noise: float, base: Path) -
     print(f"tiled / untiled mean error: {b / a:.4f} ({int(near.sum()):,} points near borders)")
 
 
+def dask_scaling(n: int, tile_points: int, seed_k: float, base: Path) -> None:
+    """The same tiled job through LocalClusters of 1 and 2 worker processes (one thread
+    each): seconds, speed-up, and a check that both outputs are bit-identical."""
+    from ipfn_fast.tiling import denoise_file
+
+    src = base / "dask_in.npy"
+    write_terrain(src, n, "npy")
+    rows, outputs = [], {}
+    for workers in (1, 2):
+        dst = base / f"dask_{workers}.npy"
+        t0 = time.perf_counter()
+        report = denoise_file(src, dst, tile_points=tile_points, client=f"local:{workers}",
+                              seed_k=seed_k, force=True)
+        rows.append((workers, report.tiles, time.perf_counter() - t0))
+        outputs[workers] = np.load(dst)
+    same = np.array_equal(outputs[1], outputs[2])
+    print(f"\n{n:,} terrain points, tile_points {tile_points:,}, seed_k {seed_k:g}, shipped "
+          f"weights; outputs bit-identical: {same}")
+    print("| Dask workers | tiles | seconds (incl. cluster start) | points/s | speed-up |")
+    print("|---:|---:|---:|---:|---:|")
+    for workers, tiles, seconds in rows:
+        print(f"| {workers} | {tiles} | {seconds:.1f} | {n / seconds:,.0f} | "
+              f"{rows[0][2] / seconds:.2f}x |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1e6,1e7,1e8")
@@ -163,13 +188,16 @@ def main() -> None:
     parser.add_argument("--network", choices=("tiny", "default"), default="tiny")
     parser.add_argument("--format", choices=("npy", "laz"), default="npy")
     parser.add_argument("--workdir", default=None, help="where the files go (default: a temp dir)")
-    parser.add_argument("--seed-k", type=float, default=6.0,
-                        help="patch oversampling (6 = the default; 1 makes a tiny-network "
+    parser.add_argument("--seed-k", type=float, default=4.0,
+                        help="patch oversampling (4 = denoise's default; 1 makes a tiny-network "
                              "run of 100M points take minutes, with smaller patch tensors)")
     parser.add_argument("--compare", type=float, default=None, metavar="N",
                         help="instead: tiled against untiled on N points with the shipped "
                              "weights (quality and seams)")
     parser.add_argument("--noise", type=float, default=0.15, help="--compare noise std (m)")
+    parser.add_argument("--dask-scaling", type=float, default=None, metavar="N",
+                        help="instead: N terrain points through Dask LocalClusters of 1 and "
+                             "2 single-thread workers (the shipped weights), side by side")
     parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -178,6 +206,13 @@ def main() -> None:
         return
     base = Path(args.workdir or tempfile.mkdtemp(prefix="bench_tiling_"))
     base.mkdir(parents=True, exist_ok=True)
+    if args.dask_scaling:
+        try:
+            dask_scaling(int(args.dask_scaling), args.tile_points, args.seed_k, base)
+        finally:
+            if args.workdir is None:
+                shutil.rmtree(base, ignore_errors=True)
+        return
     if args.compare:
         try:
             compare(int(args.compare), args.tile_points, args.seed_k, args.noise, base)
