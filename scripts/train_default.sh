@@ -23,5 +23,5 @@ exec python3 -m ipfn_fast.train \
   ${INIT_FROM:+--init-from "$INIT_FROM"} \
   --patch-size 1000 --batch-size "${BATCH:-8}" --lr "${LR:-1e-4}" --patience "${PATIENCE:-3}" \
   --precision "${PRECISION:-auto}" --val-every "${VAL_EVERY:-100}" --hours "${HOURS:-2.5}" \
-  --loss-balance "${LOSS_BALANCE:-noise}" \
+  --loss-balance "${LOSS_BALANCE:-noise}" --balance-floor "${BALANCE_FLOOR:-0.005}" \
   --no-progress "$@"

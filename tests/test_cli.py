@@ -190,6 +190,11 @@ def test_train_arguments_go_to_the_trainer(monkeypatch, tmp_path):
     assert cli.main(["train", "--meshes", str(tmp_path), "--out", str(tmp_path / "r"),
                      "--steps", "3", "--precision", "bfloat16"]) == 7
     assert seen["a"].steps == 3 and seen["a"].precision == "bfloat16"
+    assert seen["a"].loss_balance == "none" and seen["a"].balance_floor == 0.002
+    seen.clear()
+    assert cli.main(["train", "--meshes", str(tmp_path), "--out", str(tmp_path / "r"),
+                     "--loss-balance", "noise", "--balance-floor", "0.005"]) == 7
+    assert seen["a"].loss_balance == "noise" and seen["a"].balance_floor == 0.005
     assert cli.main(["train", "--precision", "fp8"]) == 2  # argparse: bad choice, no trace
 
 

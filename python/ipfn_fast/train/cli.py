@@ -45,6 +45,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--loss-balance", choices=["none", "noise"], default="none",
                         help="noise: divide each patch's loss by its input noise energy, so "
                              "that low-noise and clean patches are learnt too (none: paper)")
+    parser.add_argument("--balance-floor", type=float, default=0.002,
+                        help="with --loss-balance noise: noise std (fraction of the unit "
+                             "sphere) below which patches weigh the same (default 0.002)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -100,6 +103,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
                                plateau_patience=args.patience, precision=args.precision,
                                loss=args.loss, loss_balance=args.loss_balance,
+                               balance_floor=args.balance_floor,
                                val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
