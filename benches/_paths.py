@@ -6,6 +6,8 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
+
 SHARED = Path(os.environ.get("IPFN_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 
 
@@ -19,3 +21,18 @@ def median_time(fn, repeats: int, warmup: int = 0) -> float:
         fn()
         times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def numpy_stitch(idx: np.ndarray, w: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
+    """The numpy peer of argmax stitching: ``maximum.at`` scatter of the weights, the first
+    winning membership per point by ``minimum.at``, then a gather of its ``(N, 3)`` values."""
+    flat_idx, flat_w = idx.ravel(), w.ravel()
+    best = np.full(n, -np.inf, np.float32)
+    np.maximum.at(best, flat_idx, flat_w)
+    win = flat_w == best[flat_idx]
+    first = np.full(n, np.iinfo(np.int64).max)
+    np.minimum.at(first, flat_idx[win], np.flatnonzero(win))
+    out = np.zeros((n, 3), np.float32)
+    covered = first < np.iinfo(np.int64).max
+    out[covered] = vals.reshape(-1, 3)[first[covered]]
+    return out

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import ipfn_fast
 import numpy as np
-from _paths import median_time
+from _paths import median_time, numpy_stitch
 from ipfn_fast._reference import farthest_point_sampling_naive
 
 ROWS: list[tuple[str, int, str, float, float | None, str]] = []
@@ -166,16 +166,7 @@ def run_w4(
         record("W4 stitch", n, "numpy dense R x N argmax", t, t_ours)
 
     def scatter():
-        flat_idx, flat_w = idx.ravel(), w.ravel()
-        best = np.full(n, -np.inf, np.float32)
-        np.maximum.at(best, flat_idx, flat_w)
-        win = flat_w == best[flat_idx]
-        first = np.full(n, np.iinfo(np.int64).max)
-        np.minimum.at(first, flat_idx[win], np.flatnonzero(win))
-        out = np.zeros((n, 3), np.float32)
-        covered = first < np.iinfo(np.int64).max
-        out[covered] = vals.reshape(-1, 3)[first[covered]]
-        return out
+        return numpy_stitch(idx, w, vals, n)
 
     t = timeit(scatter, repeats)
     record("W4 stitch", n, "numpy maximum.at scatter", t, t_ours)

@@ -29,6 +29,7 @@ import ipfn_fast
 import numpy as np
 import torch
 import trimesh
+from _paths import numpy_stitch
 from ipfn_fast import pipeline
 from ipfn_fast.nn import IterativePFN, config_from_preset
 from ipfn_fast.noise import add_noise
@@ -87,16 +88,7 @@ def stitch_vs_numpy(n: int, repeats: int = 101) -> tuple[float, float]:
     vals = pts[idx] + np.float32(0.01)
 
     def scatter():
-        flat_idx, flat_w = idx.ravel(), w.ravel()
-        best = np.full(n, -np.inf, np.float32)
-        np.maximum.at(best, flat_idx, flat_w)
-        win = flat_w == best[flat_idx]
-        first = np.full(n, np.iinfo(np.int64).max)
-        np.minimum.at(first, flat_idx[win], np.flatnonzero(win))
-        out = np.zeros((n, 3), np.float32)
-        covered = first < np.iinfo(np.int64).max
-        out[covered] = vals.reshape(-1, 3)[first[covered]]
-        return out
+        return numpy_stitch(idx, w, vals, n)
 
     ours = lambda: ipfn_fast.stitch(idx, w, vals, n)
     np.testing.assert_array_equal(ours()[0], scatter())

@@ -226,6 +226,22 @@ pub fn edge_max<T: Lane>(
     Ok(())
 }
 
+/// Calls `$func::<$t, W>(args)` with `W` the layer width when it is one of the presets'
+/// widths (a compile-time constant: fully vectorised loops), else `W = 0` (run-time width).
+macro_rules! by_width {
+    ($func:ident, $t:ty, $width:expr, ($($arg:expr),*)) => {
+        match $width {
+            16 => $func::<$t, 16>($($arg),*),
+            32 => $func::<$t, 32>($($arg),*),
+            64 => $func::<$t, 64>($($arg),*),
+            128 => $func::<$t, 128>($($arg),*),
+            256 => $func::<$t, 256>($($arg),*),
+            512 => $func::<$t, 512>($($arg),*),
+            _ => $func::<$t, 0>($($arg),*),
+        }
+    };
+}
+
 /// Rows `r0..` of [`edge_relu`] (as many as `out` holds), with the layer widths of the
 /// shipped presets as compile-time constants (fully vectorised inner loops).
 #[inline(always)]
@@ -239,15 +255,7 @@ fn relu_rows<T: Lane>(
     r0: usize,
     out: &mut [T],
 ) {
-    match width {
-        16 => relu_rows_w::<T, 16>(pp, idx, width, n, k, r0, out),
-        32 => relu_rows_w::<T, 32>(pp, idx, width, n, k, r0, out),
-        64 => relu_rows_w::<T, 64>(pp, idx, width, n, k, r0, out),
-        128 => relu_rows_w::<T, 128>(pp, idx, width, n, k, r0, out),
-        256 => relu_rows_w::<T, 256>(pp, idx, width, n, k, r0, out),
-        512 => relu_rows_w::<T, 512>(pp, idx, width, n, k, r0, out),
-        _ => relu_rows_w::<T, 0>(pp, idx, width, n, k, r0, out),
-    }
+    by_width!(relu_rows_w, T, width, (pp, idx, width, n, k, r0, out))
 }
 
 /// [`relu_rows`] for `W` columns (`W = 0`: `width` columns, known at run time).
@@ -290,15 +298,7 @@ fn max_rows<T: Lane>(
     r0: usize,
     out: &mut [T],
 ) {
-    match width {
-        16 => max_rows_w::<T, 16>(prod, pp, bias, width, k, r0, out),
-        32 => max_rows_w::<T, 32>(prod, pp, bias, width, k, r0, out),
-        64 => max_rows_w::<T, 64>(prod, pp, bias, width, k, r0, out),
-        128 => max_rows_w::<T, 128>(prod, pp, bias, width, k, r0, out),
-        256 => max_rows_w::<T, 256>(prod, pp, bias, width, k, r0, out),
-        512 => max_rows_w::<T, 512>(prod, pp, bias, width, k, r0, out),
-        _ => max_rows_w::<T, 0>(prod, pp, bias, width, k, r0, out),
-    }
+    by_width!(max_rows_w, T, width, (prod, pp, bias, width, k, r0, out))
 }
 
 /// [`max_rows`] for `W` columns (`W = 0`: `width` columns, known at run time).
