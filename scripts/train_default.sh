@@ -12,6 +12,8 @@
 # (ignored once the run folder has a checkpoint). Without the balance (runs v2, with a
 # patch radius, and v3_plain) the validation score got worse than v0.1's: low-noise
 # patches weighed ~1/600 of 2.5 % ones in the plain mean and taught nothing (model card).
+# A resumed run takes its train config from this command line, not from the checkpoint:
+# keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data/meshes}
