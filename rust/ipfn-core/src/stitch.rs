@@ -14,6 +14,8 @@
 //! local array with plain compares and gathers the winning rows. When all N keys fit in one
 //! block, pass 3 reads the memberships directly (no partition). Time and memory
 //! O(N + R*P) (10 bytes per membership of scratch), never an R x N matrix.
+use std::ops::Range;
+
 use rayon::prelude::*;
 
 use crate::pool::with_threads;
@@ -58,6 +60,9 @@ fn ordered_bits(w: f32) -> u32 {
 fn key_of(w: f32, flat: usize) -> u64 {
     ((ordered_bits(w) as u64) << 32) | (u32::MAX - flat as u32) as u64
 }
+
+/// Points per chunk of the direct path's merge and gather (at most).
+const GATHER_POINTS: usize = 1 << 16;
 
 /// How far ahead (in memberships or points) the random accesses are prefetched.
 const AHEAD: usize = 24;
@@ -234,29 +239,13 @@ fn direct(
     };
     let parts = (total / min_part).clamp(1, rayon::current_num_threads());
     let part = total.div_ceil(parts);
-    let last = n as u64 - 1;
     let scanned: Vec<(Vec<u64>, [bool; 3])> = (0..parts)
         .into_par_iter()
         .map(|k| {
             let rg = k * part..((k + 1) * part).min(total);
             let mut best = vec![0u64; n];
-            let (mut bad_idx, mut nan) = (false, false);
-            let ahead = rg.end.saturating_sub(AHEAD).max(rg.start);
-            for f in rg.clone() {
-                if f < ahead {
-                    let j = (idx[f + AHEAD] as u64).min(last) as usize;
-                    prefetch(best.as_ptr().wrapping_add(j));
-                }
-                let (i, wf) = (idx[f], w[f]);
-                bad_idx |= i as u64 > last; // negatives wrap to huge
-                nan |= wf.is_nan();
-                let slot = &mut best[(i as u64).min(last) as usize];
-                *slot = (*slot).max(key_of(wf, f));
-            }
-            let bad_val = vals[rg.start * c..rg.end * c]
-                .iter()
-                .fold(false, |a, x| a | !x.is_finite());
-            (best, [bad_idx, nan, bad_val])
+            let bad = scan(idx, w, &vals[rg.start * c..rg.end * c], rg, &mut best);
+            (best, bad)
         })
         .collect();
     let mut bad = [false; 3];
@@ -269,7 +258,9 @@ fn direct(
     let p32 = p as u32;
     let mut values = vec![0f32; n * c];
     let mut owner = vec![0i64; n];
-    let block = 1usize << BLOCK_BITS;
+    // Small point chunks, so that every thread shares the merge and the gather of a small
+    // cloud (one 64K block would leave a 50K cloud's gather on one thread).
+    let block = (n.div_ceil(4 * rayon::current_num_threads())).clamp(1 << 10, GATHER_POINTS);
     values
         .par_chunks_mut(block * c)
         .zip(owner.par_chunks_mut(block))
@@ -292,6 +283,75 @@ fn direct(
             },
         );
     Ok((values, owner))
+}
+
+/// Memberships per stage of [`scan`]: their keys and slots live in two small stack arrays.
+const STAGE: usize = 256;
+
+/// Max the keys of memberships `rg` into `best` (N-long), and report `[bad index, NaN
+/// weight, non-finite value]` over `rg` (`vals` is the rows of `rg`). Each stage of
+/// [`STAGE`] memberships first computes its keys and slots in a branch-free loop the compiler
+/// vectorises, then does the random read-modify-writes with the slots prefetched ahead. The
+/// AVX2 copy is chosen at run time where the CPU has it (the same code, wider registers).
+fn scan(idx: &[i64], w: &[f32], vals: &[f32], rg: Range<usize>, best: &mut [u64]) -> [bool; 3] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { scan_avx2(idx, w, vals, rg, best) };
+    }
+    scan_portable(idx, w, vals, rg, best)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn scan_avx2(
+    idx: &[i64],
+    w: &[f32],
+    vals: &[f32],
+    rg: Range<usize>,
+    best: &mut [u64],
+) -> [bool; 3] {
+    scan_portable(idx, w, vals, rg, best)
+}
+
+#[inline(always)]
+fn scan_portable(
+    idx: &[i64],
+    w: &[f32],
+    vals: &[f32],
+    rg: Range<usize>,
+    best: &mut [u64],
+) -> [bool; 3] {
+    let last = best.len() as u64 - 1;
+    let (mut top, mut nan) = (0u64, 0u32);
+    let mut keys = [0u64; STAGE];
+    let mut slots = [0u32; STAGE];
+    let mut f0 = rg.start;
+    while f0 < rg.end {
+        let len = STAGE.min(rg.end - f0);
+        let (ii, ww) = (&idx[f0..f0 + len], &w[f0..f0 + len]);
+        for t in 0..len {
+            let i = ii[t] as u64; // negatives wrap to huge
+            top = top.max(i);
+            slots[t] = i.min(last) as u32;
+            // Exponent all ones and a mantissa: NaN (branch-free, so that it vectorises).
+            nan |= ((ww[t].to_bits() & 0x7fff_ffff) > 0x7f80_0000) as u32;
+            keys[t] = key_of(ww[t], f0 + t);
+        }
+        for t in 0..len {
+            if t + AHEAD < len {
+                prefetch(best.as_ptr().wrapping_add(slots[t + AHEAD] as usize));
+            }
+            let slot = &mut best[slots[t] as usize];
+            *slot = (*slot).max(keys[t]);
+        }
+        f0 += len;
+    }
+    // Exponent all ones: infinite or NaN.
+    let inf = vals.iter().fold(0u32, |a, x| {
+        a | ((x.to_bits() & 0x7f80_0000) == 0x7f80_0000) as u32
+    });
+    [top > last, nan != 0, inf != 0]
 }
 
 fn blocked(
@@ -499,13 +559,14 @@ mod tests {
         #![proptest_config(ProptestConfig::with_cases(64))]
 
         #[test]
-        fn every_path_matches_dense(n in 1usize..50, r in 1usize..8, p in 1usize..10, seed in any::<u64>()) {
+        fn every_path_matches_dense(n in 1usize..400, r in 1usize..12, p in 1usize..80, seed in any::<u64>()) {
             let p = p.min(n);
             let shape = (r, p, 2);
             let mut s = seed;
             let mut next = || { s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); (s >> 33) as usize };
             let idx: Vec<i64> = (0..r * p).map(|_| (next() % n) as i64).collect();
-            let w: Vec<f32> = (0..r * p).map(|_| (next() % 4) as f32 * 0.25).collect();
+            // Negative weights too (the order-preserving key map), and ties.
+            let w: Vec<f32> = (0..r * p).map(|_| (next() % 8) as f32 * 0.25 - 1.0).collect();
             let vals: Vec<f32> = (0..r * p * 2).map(|_| next() as f32).collect();
             let expect = dense(&idx, &w, &vals, shape, n);
             for threads in [1, 2] {
