@@ -1,13 +1,20 @@
-"""Inference guard experiment: cap each point's displacement at c x the estimated noise.
+"""Do-no-harm experiment: the shipped default policy against capped and uncapped weights.
 
-    python scripts/eval_guard.py     # 6 evaluation meshes, 10K points, ~10 min on 2 cores
+    python scripts/eval_guard.py                       # default policy vs v0.1, guard off
+    python scripts/eval_guard.py --weights v01=default,v3=runs/v3/weights.safetensors
 
-The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds), one float32 denoise per cloud
-(shipped weights), then ``denoise``'s own cap (pipeline.cap_displacement) at c = 1.5, 2, 3
-applied to its displacements; prints the CD of each variant and a table of means (x 1e5),
-with the number of shapes that came out worse than their input.
+The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds) of the 6 evaluation meshes at
+10K points, Poisson-disk and scan-line samples, noise 0-2.5 %. ``auto`` is ``denoise``
+with its defaults (the shipped weights with ``guard="auto"``); every ``--weights`` entry is
+one ``denoise(..., model, guard=None)`` per cloud (precision ``auto``), then
+``denoise``'s plain cap (pipeline.cap_displacement) at c = 1.5, 2, 3 applied to its
+displacements. Prints the CD of each variant per cloud and a
+table of means (x 1e5) with the number of shapes that came out worse than their input; at
+noise 0 (where any move is worse) the table gives the mean displacement in % of the
+unit-sphere radius instead (the issue's bound: 0.1 %).
 """
 
+import argparse
 from pathlib import Path
 
 import ipfn_fast
@@ -19,32 +26,54 @@ from ipfn_fast.noise import estimate_noise
 from ipfn_fast.pipeline import cap_displacement
 
 SHAPES = ("fertility", "m355", "cycloidal", "chair_model", "ADIS16480", "busted")
-CAPS = (1.5, 2.0, 3.0)
-NAMES = ["noisy", "jet k=12", "ipfn", *(f"cap {c}" for c in CAPS)]
 
 
 def main() -> None:
-    meshes = sorted(p for p in (Path(__file__).resolve().parents[2] / "shared/data/meshes").iterdir()
-                    if p.stem in SHAPES)
-    specs = [("gaussian", 0.001), ("gaussian", 0.0025), ("gaussian", 0.01)]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default="v0.1=default",
+                        help="comma list of NAME=WEIGHTS (a shipped name or a .safetensors path)")
+    parser.add_argument("--noise", default="0,0.001,0.0025,0.005,0.01,0.02,0.025")
+    parser.add_argument("--samplings", default="poisson,scanline")
+    parser.add_argument("--resolution", type=int, default=10000)
+    parser.add_argument("--caps", default="1.5,2,3", help="plain caps to try ('' for none)")
+    parser.add_argument("--meshes", type=Path,
+                        default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
+    args = parser.parse_args()
+    weights = dict(item.split("=", 1) for item in args.weights.split(",") if item.strip())
+    caps = [float(c) for c in args.caps.split(",") if c.strip()]
+    names = ["noisy", "jet k=12", "auto"] + [f"{w}{suffix}" for w in weights
+                                              for suffix in ("", *(f" cap {c:g}" for c in caps))]
+    meshes = sorted(p for p in args.meshes.iterdir() if p.stem in SHAPES)
+    specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     jet = jet_method(12)
     rows: dict[tuple[str, str], list[float]] = {}
-    for c in evaluation_clouds(meshes, [10000], specs, ("poisson", "scanline")):
-        out = ipfn_fast.denoise(c.noisy, precision="float32")
+    for c in evaluation_clouds(meshes, [args.resolution], specs, args.samplings.split(",")):
         sigma = estimate_noise(c.noisy) * unit_sphere(c.noisy).scale
-        variants = {"noisy": c.noisy, "jet k=12": jet(c.noisy), "ipfn": out}
-        for cap in CAPS:
-            variants[f"cap {cap}"] = cap_displacement(c.noisy, out, cap * sigma)
+        variants = {"noisy": c.noisy, "jet k=12": jet(c.noisy), "auto": ipfn_fast.denoise(c.noisy)}
+        for name, model in weights.items():
+            out = ipfn_fast.denoise(c.noisy, model, guard=None)
+            variants[name] = out
+            for cap in caps:
+                variants[f"{name} cap {cap:g}"] = cap_displacement(c.noisy, out, cap * sigma)
         key = f"{c.sampling} {c.scale * 100:g}%"
-        cds = {name: chamfer_distance(pts, c.clean) for name, pts in variants.items()}
-        for name, cd in cds.items():
-            rows.setdefault((key, name), []).append(cd)
-        print(c.shape, key, {n: round(v * 1e5, 2) for n, v in cds.items()}, flush=True)
-    print("\n| setting | " + " | ".join(NAMES) + " |")
-    for key in sorted({k for k, _ in rows}):
+        if c.scale == 0:  # mean move in % of the radius
+            score = {n: 100 * np.linalg.norm(p - c.noisy, axis=1).mean() / c.radius
+                     for n, p in variants.items()}
+        else:
+            score = {n: chamfer_distance(p, c.clean) * 1e5 for n, p in variants.items()}
+        for name, value in score.items():
+            rows.setdefault((key, name), []).append(value)
+        print(c.shape, key, {n: round(v, 3) for n, v in score.items()}, flush=True)
+    print("\nMean CD x 1e5 (shapes worse than their input); noise 0: mean move, % of radius")
+    print("\n| setting | " + " | ".join(names) + " |")
+    print("|---" * (len(names) + 1) + "|")
+    for key in sorted({k for k, _ in rows}, key=lambda k: (k.split()[0], float(k.split()[1][:-1]))):
         noisy = np.array(rows[(key, "noisy")])
-        cells = [f"{np.mean(rows[(key, n)]) * 1e5:.2f} ({int((np.array(rows[(key, n)]) > noisy).sum())} worse)"
-                 for n in NAMES]
+        if key.endswith(" 0%"):
+            cells = [f"{np.mean(rows[(key, n)]):.3f}" for n in names]
+        else:
+            cells = [f"{np.mean(rows[(key, n)]):.2f} ({int((np.array(rows[(key, n)]) > noisy).sum())})"
+                     for n in names]
         print(f"| {key} | " + " | ".join(cells) + " |")
 
 

@@ -76,24 +76,95 @@ def test_bfloat16_matches_float32_quality(surface):
 
 def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     """guard=c: no point moves farther than c x the estimated noise; on a very clean input
-    (0.1 %) that keeps the shipped weights from roughening it."""
+    (0.1 %) that keeps the shipped weights from roughening it. The default policy ("auto":
+    low-noise weights, moves projected on the normals and capped at 0.5 x at this noise)
+    does better still."""
     from ipfn_fast.geometry import unit_sphere
     from ipfn_fast.noise import estimate_noise
 
     clean = surface[2]
     noisy = add_noise(clean, "gaussian", 0.001, seed=13)
-    free = ipfn_fast.denoise(noisy, precision="float32")
+    free = ipfn_fast.denoise(noisy, precision="float32", guard=None)
     guarded = ipfn_fast.denoise(noisy, precision="float32", guard=1.5)
+    auto = ipfn_fast.denoise(noisy, precision="float32")
     limit = 1.5 * estimate_noise(noisy) * unit_sphere(noisy).scale
     assert np.linalg.norm(guarded - noisy, axis=1).max() <= limit * (1 + 1e-9)
+    assert np.linalg.norm(auto - noisy, axis=1).max() <= limit / 3 * (1 + 1e-9)
     assert chamfer_distance(guarded, clean) < 0.5 * chamfer_distance(free, clean)
+    assert chamfer_distance(auto, clean) < 0.8 * chamfer_distance(guarded, clean)
     with pytest.raises(ValueError, match="guard"):
         ipfn_fast.denoise(noisy, guard=0)
+    with pytest.raises(ValueError, match="guard must be 'auto', None or a positive number"):
+        ipfn_fast.denoise(noisy, guard="on")
     # A known noise level replaces the estimate.
     sigma = 0.5 * estimate_noise(noisy) * unit_sphere(noisy).scale
     given = ipfn_fast.denoise(noisy, precision="float32", guard=1.0, noise=sigma)
     assert np.linalg.norm(given - noisy, axis=1).max() <= sigma * (1 + 1e-9)
     with pytest.raises(ValueError, match="noise must be None or a positive number"):
         ipfn_fast.denoise(noisy, guard=1.0, noise=-1.0)
-    with pytest.raises(ValueError, match="pass guard=c as well"):
-        ipfn_fast.denoise(noisy, noise=sigma)
+    with pytest.raises(ValueError, match="pass guard='auto' or guard=c"):
+        ipfn_fast.denoise(noisy, guard=None, noise=sigma)
+
+
+def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, monkeypatch):
+    """guard="auto" with the shipped weights: the low-noise weights below 0.75 % of the
+    radius, projection + cap below 1.5 %, the default weights' output as is above; the
+    level comes from noise= when given (so a tiled run decides once for every tile)."""
+    from ipfn_fast import pipeline
+    from ipfn_fast.geometry import unit_sphere
+
+    clean = surface[2]
+    radius = unit_sphere(clean).scale
+    chosen, projected = [], []
+    resolve, project = pipeline.resolve_model, pipeline.project_on_normals
+    monkeypatch.setattr(pipeline, "resolve_model",
+                        lambda m, **kw: (chosen.append(m), resolve(m, **kw))[1])
+    monkeypatch.setattr(pipeline, "project_on_normals",
+                        lambda *a, **kw: (projected.append(1), project(*a, **kw))[1])
+    noisy = add_noise(clean, "gaussian", 0.02, seed=5)
+    for level, weights, proj in ((0.003, "lownoise", 1), (0.01, None, 1), (0.02, None, 0)):
+        chosen.clear(), projected.clear()
+        out = ipfn_fast.denoise(noisy, noise=level * radius)
+        assert chosen[-1] == weights and len(projected) == proj, level
+        if proj:
+            cap = pipeline.auto_cap(level) * level * radius
+            assert np.linalg.norm(out - noisy, axis=1).max() <= cap * (1 + 1e-9)
+    # Above the thresholds "auto" is exactly the network's output.
+    np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=0.02 * radius),
+                                  ipfn_fast.denoise(noisy, guard=None))
+    # With another model "auto" is no guard.
+    model = ipfn_fast.load_model("default")
+    np.testing.assert_array_equal(ipfn_fast.denoise(noisy, model, noise=1e-6),
+                                  ipfn_fast.denoise(noisy, model, guard=None))
+
+
+def test_auto_cap_grows_with_the_noise_level():
+    from ipfn_fast.pipeline import auto_cap
+
+    assert auto_cap(0.0) == auto_cap(1e-4) == auto_cap(0.001) == 0.5
+    assert auto_cap(0.002) == 1.0 and auto_cap(0.004) == 1.5 and auto_cap(0.02) == 2.0
+
+
+def test_project_on_normals_keeps_only_the_normal_component():
+    from ipfn_fast.pipeline import project_on_normals
+
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)].astype(np.float32)
+    after = plane + rng.normal(0, 0.01, plane.shape).astype(np.float32) * [1, 1, 0]
+    after[:, 2] += 0.05  # a slide along the plane plus a lift off it
+    out = project_on_normals(plane, after)
+    np.testing.assert_allclose(out[:, :2], plane[:, :2], atol=1e-6)
+    np.testing.assert_allclose(out[:, 2], 0.05, atol=1e-6)
+    # A curved, noisy surface against the brute-force numpy oracle, every thread count.
+    from ipfn_fast import _reference
+
+    sphere = rng.normal(size=(300, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    moved = sphere + rng.normal(0, 0.02, sphere.shape)
+    expect = _reference.project_on_normals(sphere, moved, 16)
+    for threads in (1, 2):
+        got = project_on_normals(sphere.astype(np.float32), moved.astype(np.float32), 16,
+                                 num_threads=threads)
+        np.testing.assert_allclose(got, expect, atol=2e-5)
+    with pytest.raises(ValueError, match="before .* and after .* must hold the same number"):
+        project_on_normals(plane, after[:10])

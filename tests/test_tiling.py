@@ -285,6 +285,22 @@ def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkey
     assert len(estimates) == 2  # an explicit noise needs no estimate
 
 
+def test_lidar_like_terrain_stays_at_the_sensor_noise(tmp_path):
+    """Airborne-LiDAR-like: 3 cm noise on a 60 m tile (0.07 % of the radius, below the
+    training range). The default policy (guard "auto") keeps every move at the scale of the
+    noise, median below it, tiled and untiled alike, and does not raise the height error."""
+    _, noisy = terrain(8000, seed=6, noise=0.03)
+    src = tmp_path / "lidar.npy"
+    np.save(src, noisy)
+    for tile_points in (None, 3000):
+        out = tmp_path / f"l{tile_points}.npy"
+        denoise_file(src, out, tile_points=tile_points or 100_000, **OPTS)
+        moved = np.load(out)
+        moves = np.linalg.norm(moved - noisy, axis=1) / 0.03
+        assert np.median(moves) < 1.0 and moves.max() < 3.0, (tile_points, np.median(moves))
+        assert height_error(moved).mean() <= height_error(noisy).mean() * 1.01
+
+
 class _Stop(Exception):
     pass
 

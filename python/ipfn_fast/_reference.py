@@ -111,3 +111,15 @@ def batched_knn_naive(points: np.ndarray, k: int, exclude_self: bool = True) -> 
             np.fill_diagonal(d, np.inf)
         out.append(_lex_order(d)[:, :k])
     return np.stack(out).astype(np.int64)
+
+
+def project_on_normals(before: np.ndarray, after: np.ndarray, k: int) -> np.ndarray:
+    """Oracle of :func:`ipfn_fast.pipeline.project_on_normals`: brute-force kNN, numpy PCA."""
+    after64 = np.asarray(after, dtype=np.float64)
+    d2 = ((after64[:, None] - after64[None]) ** 2).sum(-1)
+    idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    nb = after64[idx] - after64[idx].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    normal = vectors[:, :, 0]
+    step = after64 - before
+    return before + (step * normal).sum(axis=1, keepdims=True) * normal

@@ -8,6 +8,7 @@ atomically and never onto the input file.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -103,6 +104,23 @@ def _outlier_spec(text: str | None, option: str = "--outliers"):
         raise CliError(f"{option}: {err}") from None
 
 
+def _guard(text: str) -> str | float:
+    """``--guard``: "auto", "off" or a positive number (denoise's guard: "auto", None, c)."""
+    if text in ("auto", "off"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto, off or a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _guard_option(value: str | float) -> str | float | None:
+    return None if value == "off" else value
+
+
 def _cmd_denoise(args) -> int:
     if args.example:
         if len(args.paths) != 1:
@@ -174,7 +192,7 @@ def _cmd_denoise(args) -> int:
                 device=device,
                 precision=args.precision,
                 progress=not args.no_progress,
-                **({} if args.guard is None else {"guard": args.guard}),
+                **({} if args.guard is None else {"guard": _guard_option(args.guard)}),
                 **({} if args.noise is None else {"noise": args.noise}),
                 nan_policy="keep",
             ),
@@ -223,7 +241,7 @@ def _denoise_tiled(args, src: Path, out: Path, device, outlier_spec) -> int:
     if args.seed_k is not None:
         options["seed_k"] = args.seed_k
     if args.guard is not None:
-        options["guard"] = args.guard
+        options["guard"] = _guard_option(args.guard)
     if args.noise is not None:
         options["noise"] = args.noise
     if outlier_spec is not None:
@@ -414,12 +432,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="patch oversampling: each point lies in about this many patches "
                         "(default 4; the paper's 6 is 1.5x slower for <1 %% lower CD)")
     d.add_argument("--device", default=None, help="torch device, e.g. cuda (default: auto)")
-    d.add_argument("--guard", type=float, default=None, metavar="C",
-                   help="move no point farther than C x the estimated noise (e.g. 1.5; for "
-                        "very clean scans)")
+    d.add_argument("--guard", type=_guard, default=None, metavar="auto|off|C",
+                   help="do-no-harm policy: auto (default: with the shipped weights, low-noise "
+                        "weights and moves projected on the surface normal and capped for "
+                        "clean clouds), off (the network's output as is), or C: move no "
+                        "point farther than C x the estimated noise")
     d.add_argument("--noise", type=float, default=None, metavar="SIGMA",
-                   help="with --guard: the noise std in the units of the points (e.g. the "
-                        "sensor's), instead of the estimate")
+                   help="the noise std in the units of the points (e.g. the sensor's), "
+                        "instead of the estimate, for --guard")
     d.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
                    help="network precision; auto = bfloat16 where the CPU/GPU computes it "
                         "natively (AMX, AVX512-BF16, tensor cores), else float32")

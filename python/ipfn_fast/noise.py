@@ -99,9 +99,10 @@ def parse_noise_spec(spec: str) -> tuple[str, float]:
     return kind, scale
 
 
-def _raw_noise_estimate(unit: np.ndarray, radius: float, quantile: float, num_queries: int,
-                        seed: int, num_threads: int) -> float:
-    """Uncalibrated estimate on unit-sphere points; see :func:`estimate_noise`."""
+def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
+                        num_queries: int, seed: int, num_threads: int) -> list[float]:
+    """Uncalibrated estimates on unit-sphere points, one per radius (one kNN query for
+    all); see :func:`estimate_noise`."""
     from ipfn_fast import ops
 
     n = unit.shape[0]
@@ -109,27 +110,44 @@ def _raw_noise_estimate(unit: np.ndarray, radius: float, quantile: float, num_qu
     queries = np.sort(rng.choice(n, size=min(num_queries, n), replace=False))
     k = min(_MAX_NEIGHBOURS, n)
     idx, d2 = ops.knn(unit, unit[queries], k, num_threads=num_threads)
-    nb = unit[idx].astype(np.float64)                        # (Q, k, 3)
+    # Blocks of queries keep the scratch (about 12 KB a query) cache-sized and reused.
+    var = [np.concatenate([_quadric_variances(unit[idx[b:b + _BLOCK]].astype(np.float64),
+                                              d2[b:b + _BLOCK], r)
+                           for b in range(0, len(queries), _BLOCK)]) for r in radii]
+    # A low quantile skips neighbourhoods on sharp edges and thin parts, where even a
+    # clean surface leaves a quadric residual; flat and smooth regions dominate it.
+    return [float(np.sqrt(np.quantile(v, quantile))) for v in var]
+
+
+_BLOCK = 512
+
+
+def _quadric_variances(nb: np.ndarray, d2: np.ndarray, radius: float) -> np.ndarray:
+    """``(Q,)`` residual variances of quadric fits to neighbourhoods ``nb (Q, k, 3)`` cut to
+    the ball of ``radius`` (squared distances ``d2 (Q, k)``)."""
     # Neighbourhood = the ball of `radius`, but never fewer than _MIN_NEIGHBOURS points.
-    w = (d2 <= radius * radius).astype(np.float64)
-    w[:, :_MIN_NEIGHBOURS] = 1.0
+    inside = d2 <= radius * radius
+    inside[:, :_MIN_NEIGHBOURS] = True
+    # Neighbours come nearest first: columns past the largest ball hold no member.
+    cols = int(max(_MIN_NEIGHBOURS, inside.sum(axis=1).max()))
+    nb, w = nb[:, :cols], inside[:, :cols].astype(np.float64)
     count = w.sum(axis=1)
     mean = (nb * w[..., None]).sum(axis=1) / count[:, None]
     centred = (nb - mean[:, None]) * w[..., None]
-    cov = np.einsum("qki,qkj->qij", centred, centred) / count[:, None, None]
+    cov = np.matmul(centred.transpose(0, 2, 1), centred) / count[:, None, None]
     _, frame = np.linalg.eigh(cov)                            # column 0 = normal
-    local = np.einsum("qki,qij->qkj", nb - mean[:, None], frame)
+    local = np.matmul(nb - mean[:, None], frame)
     h, u, v = local[..., 0], local[..., 1], local[..., 2]
     # Height over the tangent plane as a quadric in (u, v): curvature is not noise.
-    design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=-1) * w[..., None]
+    design = np.empty(u.shape + (6,))
+    for j, column in enumerate((u * u, u * v, v * v, u, v, 1.0)):
+        design[..., j] = column
+    design *= w[..., None]
     target = h * w
-    gram = np.einsum("qki,qkj->qij", design, design) + 1e-12 * np.eye(6)
-    coef = np.linalg.solve(gram, np.einsum("qki,qk->qi", design, target)[..., None])[..., 0]
-    resid = target - np.einsum("qki,qi->qk", design, coef)
-    var = (resid ** 2).sum(axis=1) / np.maximum(count - 6.0, 1.0)
-    # A low quantile skips neighbourhoods on sharp edges and thin parts, where even a
-    # clean surface leaves a quadric residual; flat and smooth regions dominate it.
-    return float(np.sqrt(np.quantile(var, quantile)))
+    gram = np.matmul(design.transpose(0, 2, 1), design) + 1e-12 * np.eye(6)
+    coef = np.linalg.solve(gram, np.matmul(design.transpose(0, 2, 1), target[..., None]))
+    resid = target - np.matmul(design, coef)[..., 0]
+    return (resid ** 2).sum(axis=1) / np.maximum(count - 6.0, 1.0)
 
 
 _MAX_NEIGHBOURS = 256
@@ -140,17 +158,27 @@ _MIN_NEIGHBOURS = 24
 #: r / s over Poisson-disk samples of the training meshes at 10K and 50K points (0.91 at
 #: s = 2 %, 0.85 at 2.5 %, 0.79 at 3 %).
 _CAL_B = 270.0
+#: The half-radius estimate over the full-radius one on smooth surfaces: median 0.95, 0.91,
+#: 0.83 at s = 0.5, 1, 2 % over 12 training meshes at 10K points (Poisson-disk).
+_HALF_RATIO = 0.9
+#: How much larger the full-radius estimate must be to be taken for thin parts.
+_THIN_RATIO = 1.5
+#: ... and the largest half-radius reading taken for a thin-parts cloud.
+_THIN_MAX = 0.01
 
 
 def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
-                   num_queries: int = 4000, seed: int = 0, num_threads: int = -1) -> float:
+                   num_queries: int = 1000, seed: int = 0, num_threads: int = -1) -> float:
     """Estimates the noise level of a cloud of samples of a surface.
 
     For ``num_queries`` random points, fits a quadric height field over the local tangent
     plane (PCA of the neighbours within ``radius``, at least 24 and at most 256 of them) and
     measures the residual variance; the ``quantile`` of these variances, calibrated so that
-    isotropic Gaussian noise of std ``s`` reads about ``s``, is returned. Cost: one kNN
-    query of ``num_queries x 256`` plus small dense algebra (about 0.3 s).
+    isotropic Gaussian noise of std ``s`` reads about ``s``, is returned. The same is done
+    in balls of half the radius; where the full radius reads more than 1.5x as much, its
+    balls hold thin parts (two faces of a board) rather than noise and the half-radius
+    reading is returned (when it is below 1 %). Cost: one kNN query of ``num_queries x 256`` plus small dense
+    algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes).
 
     Args:
         points: ``(N, 3)`` finite array, any units, N >= 7.
@@ -183,9 +211,20 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
     unit = unit_sphere(arr).apply(arr).astype(np.float32)
-    raw = _raw_noise_estimate(unit, float(radius), float(quantile), int(num_queries), int(seed),
-                              num_threads)
-    # Invert r = s / (1 + b s^2) on its increasing branch (s < 1 / sqrt(b) = 6 %); cap there.
+    full, half = (_calibrated(r) for r in _raw_noise_estimate(
+        unit, (float(radius), 0.5 * float(radius)), float(quantile), int(num_queries),
+        int(seed), num_threads))
+    half /= _HALF_RATIO
+    # Thin parts (a board's two faces, a chair's slats) and fine detail fill the ball of
+    # `radius` with more than one surface and read as noise; half the radius sees one. On
+    # a smooth surface both read alike (within about 10 %), so only a large disagreement
+    # switches to the smaller ball (chair_model at noise 0: 2.26 % -> 0.05 %). Above 1 % the
+    # half-radius fit starts to follow the noise itself and reads low: keep the full one.
+    return half if half * _THIN_RATIO < full and half < _THIN_MAX else full
+
+
+def _calibrated(raw: float) -> float:
+    """Invert r = s / (1 + b s^2) on its increasing branch (s < 1 / sqrt(b) = 6 %); cap there."""
     disc = 1.0 - 4.0 * _CAL_B * raw * raw
     if raw == 0:
         return 0.0

@@ -53,6 +53,19 @@ __all__ = [
 #: table of the development split (README, "Speed against quality"); the paper used 6.
 DEFAULT_SEED_K = 4
 
+#: ``guard="auto"`` with the shipped weights (README "Do no harm"): below this estimated noise
+#: (std, fraction of the unit-sphere radius) every move is projected onto the output's local
+#: normal and capped at :func:`auto_cap` estimated stds; above it the network's output is
+#: kept as is. Chosen on the development split's do-no-harm grid: at 1 % noise projecting
+#: and capping lowered the mean CD by 3-18 %, at 2 % it raised it by 1-2 %.
+AUTO_GUARD_BELOW = 0.015
+#: Below this estimated noise the shipped ``lownoise`` weights filter the cloud instead of
+#: ``default`` (same architecture, trained with the noise-balanced loss): at 0.1-0.5 % noise
+#: they leave 2.5-4.4x less excess CD, at 1-2.5 % ``default`` is better (README).
+AUTO_LOW_NOISE_BELOW = 0.0075
+#: Neighbours of the PCA normals of the projection.
+NORMAL_K = 16
+
 PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
 
 
@@ -335,6 +348,35 @@ def cap_displacement(before: np.ndarray, after: np.ndarray, max_move: float) -> 
     return before + step * np.minimum(1.0, max_move / np.maximum(length, 1e-300))
 
 
+def auto_cap(relative_noise: float) -> float:
+    """The cap of ``guard="auto"``, in noise stds, for a noise std ``relative_noise``
+    (fraction of the unit-sphere radius): 0.5 at 0.1 % and below, +0.5 per doubling, 2 from
+    0.8 % on. The cleaner the cloud, the less the network's moves are worth: on the
+    development split's grid the best cap was about 0.5 at 0.1 % noise, 1 at 0.25 %, 1.5-2
+    at 0.5 % and 2 at 1 % (README "Do no harm"); below the training range (0.05 %, e.g.
+    airborne LiDAR tiles at 0.01 %) a move of half the noise is all the evidence allows."""
+    steps = math.log2(max(relative_noise, 1e-12) / 0.001)
+    return float(min(2.0, max(0.5, 0.5 + 0.5 * steps)))
+
+
+def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
+                       num_threads: int = -1) -> np.ndarray:
+    """``after`` with every point's move from ``before`` replaced by its component along the
+    local normal of ``after`` (PCA of its ``k`` nearest neighbours in ``after``, in the Rust
+    core): moves off the surface are kept, slides along it dropped. ``(N, 3)`` float32 in
+    and out; N >= k.
+
+    On clean and low-noise clouds the network's tangential moves re-space the points (a
+    scan's rows drift together) and raise the error; a surface filter only needs the normal
+    component (README "Do no harm")."""
+    from ipfn_fast import _core
+
+    before = np.ascontiguousarray(before, dtype=np.float32)
+    after = np.ascontiguousarray(after, dtype=np.float32)
+    return _core.project_on_normals(before, after, min(int(k), after.shape[0]),
+                                    ops._threads(num_threads))
+
+
 def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,
                   stitching: bool, weight_support: float, device: torch.device,
                   batch_size: int | None, num_threads: int, progress: bool,
@@ -357,7 +399,7 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
             fast: bool = True, precision: str = "auto", outliers: Any = None,
-            return_mask: bool = False, guard: float | None = None,
+            return_mask: bool = False, guard: float | str | None = "auto",
             noise: float | None = None, normalization: Normalization | None = None):
     """Denoise a point cloud with IterativePFN and generalized patch stitching.
 
@@ -412,17 +454,22 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             and returned *unchanged* (row alignment is kept; drop them with the mask).
         return_mask: also return the ``(N,)`` bool numpy mask of the rows that were smoothed
             (finite and not an outlier).
-        guard: None, or c > 0: no point moves farther than ``c`` times the cloud's estimated
-            noise std (:func:`ipfn_fast.noise.estimate_noise`, measured once on the input)
-            in each external iteration. A safety net for very clean scans, not a cure: with
-            the v0.1 weights at 0.1 % noise, c = 1.5 cut the mean CD x 1e5 of the six
-            evaluation meshes from 7.8 to 5.5 (Poisson-disk) and from 13.0 to 2.0 (scan
-            lines), against 0.6 for the input itself (README, "Do no harm"). Costs one
-            noise estimate.
-        noise: with ``guard``: the cloud's noise std in the units of the points (e.g. a
-            sensor's specification), instead of the estimate. A tiled run
+        guard: the do-no-harm policy. ``"auto"`` (default): with the shipped weights
+            (``model`` None) the cloud's noise std is estimated once
+            (:func:`ipfn_fast.noise.estimate_noise`, or ``noise``); below
+            ``AUTO_LOW_NOISE_BELOW`` (0.75 % of the unit-sphere radius) the shipped
+            ``lownoise`` weights filter it, and below ``AUTO_GUARD_BELOW`` (1.5 %) every move
+            is projected onto the output's local normal (:func:`project_on_normals`) and
+            capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
+            0.8 % and above); noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A number c > 0: no
+            point moves farther than c times the estimated std (no projection, any model).
+            None: the network's output as is. Measured on the development split (README
+            "Do no harm"): at noise 0 the mean move is 0.05-0.08 % of the radius, at
+            0.25 % noise the mean CD is 1.0x the input's instead of 2.7-4.2x.
+        noise: the cloud's noise std in the units of the points (e.g. a sensor's
+            specification), instead of the estimate, for ``guard``. A tiled run
             (:func:`ipfn_fast.denoise_file`) passes one estimate for the whole cloud, so that
-            the cap does not depend on the tiling.
+            neither the cap nor the choice of weights depends on the tiling.
         normalization: None (each iteration normalises the cloud to its own unit sphere),
             or the :class:`Normalization` to use instead: a tile of a larger cloud passes the
             whole cloud's, so that a model without ``patch_radius`` sees its patches as in an
@@ -438,16 +485,16 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         ValueError: bad shapes or arguments, non-finite rows with ``nan_policy="raise"``,
             fewer than ``k + 1`` (finite) points, or all points identical.
     """
-    if guard is not None and not (isinstance(guard, (int, float, np.integer, np.floating))
-                                  and not isinstance(guard, bool) and math.isfinite(guard)
-                                  and guard > 0):
-        raise ValueError(f"guard must be None or a positive number, got {guard!r}")
+    if guard is not None and guard != "auto" and not (
+            isinstance(guard, (int, float, np.integer, np.floating))
+            and not isinstance(guard, bool) and math.isfinite(guard) and guard > 0):
+        raise ValueError(f"guard must be 'auto', None or a positive number, got {guard!r}")
     if noise is not None and not (isinstance(noise, (int, float, np.integer, np.floating))
                                   and not isinstance(noise, bool) and math.isfinite(noise)
                                   and noise > 0):
         raise ValueError(f"noise must be None or a positive number, got {noise!r}")
     if noise is not None and guard is None:
-        raise ValueError("noise is the guard's reference: pass guard=c as well")
+        raise ValueError("noise is the guard's reference: pass guard='auto' or guard=c")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
                          f"got {precision!r}")
@@ -496,24 +543,38 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     tensors = [*network.parameters(), *network.buffers()]
     if network is model and any(t.device != device for t in tensors):
         network = copy.deepcopy(network)
-    network = network.to(device)
-    net_dtype = resolve_precision(precision, device)
-    if isinstance(network, FastIterativePFN) and network.dtype != net_dtype:
-        if model is None or isinstance(model, (str, os.PathLike)):  # cached per precision
-            from ipfn_fast.weights import resolve_weights_path
-
-            network = _load_fused(_model_cache_key(resolve_weights_path(model)), net_dtype)
-            network = network.to(device)
-        else:
-            network = network.with_precision(net_dtype)
-
-    max_move = None
-    if guard is not None:
+    # The do-no-harm policy needs the noise level before the weights are chosen.
+    policy = guard == "auto" and model is None
+    sigma = 0.0  # the noise std in the units of the points
+    if policy or (guard is not None and guard != "auto"):
         from ipfn_fast.noise import estimate_noise
 
         sigma = (float(noise) if noise is not None
                  else estimate_noise(work) * unit_sphere(work).scale)
-        max_move = float(guard) * sigma
+    # ... as a fraction of the radius of the sphere the network sees its patches in.
+    relative = sigma / (normalization or unit_sphere(work)).scale if sigma else 0.0
+    chosen = model
+    if policy and relative < AUTO_LOW_NOISE_BELOW:
+        chosen = "lownoise"
+        network = resolve_model(chosen, fast=fast)
+    network = network.to(device)
+    net_dtype = resolve_precision(precision, device)
+    if isinstance(network, FastIterativePFN) and network.dtype != net_dtype:
+        if chosen is None or isinstance(chosen, (str, os.PathLike)):  # cached per precision
+            from ipfn_fast.weights import resolve_weights_path
+
+            network = _load_fused(_model_cache_key(resolve_weights_path(chosen)), net_dtype)
+            network = network.to(device)
+        else:
+            network = network.with_precision(net_dtype)
+
+    # Projection onto the normals (policy only) and the cap on every move (input units).
+    if policy:
+        project = relative < AUTO_GUARD_BELOW
+        max_move = auto_cap(relative) * sigma if project else None
+    else:
+        project = False
+        max_move = None if guard is None or guard == "auto" else float(guard) * sigma
     for _ in range(int(niters)):
         if normalization is None:
             unit, norm = normalize(work)
@@ -524,6 +585,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,
                                  num_threads=num_threads, progress=progress, dtype=net_dtype)
+        if project and stitching:
+            filtered = project_on_normals(unit, filtered, num_threads=num_threads)
         moved = norm.restore(filtered)
         work = moved if max_move is None else cap_displacement(work, moved, max_move)
 

@@ -594,7 +594,8 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
             niters, device, batch_size, num_threads, weight_support, fast, precision,
             outliers (a spec: found per tile, halo included), guard and noise (a tiled run
             estimates the noise once, on the planning sample of the whole cloud, unless
-            ``noise`` is given: the cap is the same in every tile).
+            ``noise`` is given: the cap, and with ``guard="auto"`` the choice of weights and
+            the projection, are the same in every tile).
 
     Returns:
         a :class:`DenoiseFileReport`.
@@ -660,7 +661,11 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         center = np.asarray(manifest["center"])
         noise = manifest.get("noise")
     else:
-        want_noise = options.get("guard") is not None and options.get("noise") is None
+        # The noise level decides the guard's cap and, for the shipped weights' default
+        # policy (guard "auto"), the weights and the projection: one estimate for all tiles.
+        guard = options.get("guard", "auto")
+        want_noise = (options.get("noise") is None and guard is not None
+                      and (guard != "auto" or options.get("model") is None))
         layout, finite_count, halo_share, center, noise = _plan(
             stream, int(tile_points), patch_size, niters, int(options.get("num_threads", -1)),
             want_noise)

@@ -98,3 +98,17 @@ def test_cli_info_on_real_files(capsys):
     assert cli.main(["info", str(SHARED / "data/real/simple.las")]) == 0
     out = capsys.readouterr().out
     assert "gps_time: float64" in out and "point format 3" in out
+
+
+def test_airborne_lidar_stays_lidar():
+    """autzen_trim.laz (110K points over 1177 x 563 ft): with the default policy every move
+    stays at the scale of the estimated sensor noise (median below it); without the guard
+    the shipped weights moved points by a median of 14.7x the noise, up to 510x."""
+    import ipfn_fast
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import estimate_noise
+
+    xyz = read_points(SHARED / "data/real/autzen_trim.laz").xyz
+    sigma = estimate_noise(xyz) * unit_sphere(xyz).scale
+    moves = np.linalg.norm(ipfn_fast.denoise(xyz) - xyz, axis=1) / sigma
+    assert np.median(moves) < 1.0 and moves.max() < 3.0

@@ -12,6 +12,7 @@ pub mod fps;
 pub mod kdtree;
 pub mod knn;
 pub mod metrics;
+pub mod normals;
 pub mod outliers;
 pub mod pool;
 pub mod stitch;

@@ -1,7 +1,7 @@
 //! Bindings of the point-cloud kernels: KD-tree, kNN, FPS, patches, weights, stitching.
 use ipfn_core::kdtree::KdTree;
 use ipfn_core::stitch as stitching;
-use ipfn_core::{fps, knn, weights};
+use ipfn_core::{fps, knn, normals, weights};
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
     PyReadonlyArray3, PyUntypedArrayMethods,
@@ -134,6 +134,26 @@ fn farthest_point_sampling<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// project_on_normals(before (N, 3) float32, after (N, 3) float32, k, num_threads=-1)
+///     -> (N, 3) float32: each move kept along the normal of `after` (PCA of k neighbours)
+#[pyfunction]
+#[pyo3(signature = (before, after, k, num_threads=-1))]
+fn project_on_normals<'py>(
+    py: Python<'py>,
+    before: PyReadonlyArray2<'_, f32>,
+    after: PyReadonlyArray2<'_, f32>,
+    k: usize,
+    num_threads: i64,
+) -> PyResult<Dist2<'py>> {
+    let b = points3("before", &before)?;
+    let a = points3("after", &after)?;
+    let out = py
+        .detach(|| normals::project_on_normals(b, a, k, num_threads))
+        .map_err(to_py)?;
+    let n = out.len();
+    matrix(py, out.into_iter().flatten().collect(), n, 3)
+}
+
 /// patch_weights(sq_dists (R, P) float32, support, num_threads=-1) -> (R, P) float32
 #[pyfunction]
 #[pyo3(signature = (sq_dists, support, num_threads=-1))]
@@ -210,6 +230,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(farthest_point_sampling, m)?)?;
     m.add_function(wrap_pyfunction!(patch_weights, m)?)?;
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
+    m.add_function(wrap_pyfunction!(project_on_normals, m)?)?;
     m.add_function(wrap_pyfunction!(batched_knn, m)?)?;
     Ok(())
 }
