@@ -61,6 +61,12 @@ fn key_of(w: f32, flat: usize) -> u64 {
     ((ordered_bits(w) as u64) << 32) | (u32::MAX - flat as u32) as u64
 }
 
+/// Below this many memberships [`stitch`] runs serially. Measured at 50K points (300K
+/// memberships) alternating with numpy, which leaves the caches cold and the workers asleep
+/// as the pipeline does: 3.4-4.1 ms serial against 4.1-5.8 ms on both cores (warm and
+/// back to back, two threads win: 1.4 against 1.7 ms).
+const SERIAL_MEMBERSHIPS: usize = 1 << 20;
+
 /// Points per chunk of the direct path's merge and gather (at most).
 const GATHER_POINTS: usize = 1 << 16;
 
@@ -105,13 +111,20 @@ pub fn stitch(
     } else {
         BLOCK_BITS
     };
+    // A small stitch is a few milliseconds: waking the pool's sleeping workers (which they
+    // are after the network has run) costs more than they save, so it runs serially.
+    let threads = if patch_indices.len() < SERIAL_MEMBERSHIPS {
+        1
+    } else {
+        num_threads
+    };
     stitch_with(
         patch_indices,
         weights,
         patch_values,
         shape,
         n_points,
-        num_threads,
+        threads,
         bits,
         MIN_PART,
     )
