@@ -4,6 +4,8 @@ Usage:
     python benches/bench_tiling.py [--sizes 1e6,1e7,1e8] [--tile-points 1000000]
                                    [--network tiny|default] [--format npy|laz]
                                    [--workdir DIR] [--keep]
+    python benches/bench_tiling.py --compare 1e6 --tile-points 250000   # tiled vs untiled
+    python benches/bench_tiling.py --extent 6e5     # whole vs quarter: extent dependence
 
 For each size N a procedural terrain (a smooth height field with 5 cm Gaussian noise at a
 constant density of 25 points/m^2, UTM-like offsets, rows in random spatial order: the worst
@@ -144,16 +146,64 @@ def compare(n: int, tile_points: int, seed_k: float, noise: float, base: Path) -
     border = np.min(np.where(np.isfinite(gaps), gaps, np.inf), axis=1)
     near = border < 2.0  # within 2 m of an inner tile border (a patch radius is ~3.6 m)
     print(f"\n{n:,} points, noise {noise} m, seed_k {seed_k:g}, tile_points {tile_points:,}")
-    print("| run | tiles | seconds | mean surface error (m) | near borders | interior |")
-    print("|---|---:|---:|---:|---:|---:|")
+    from ipfn_fast.metrics import chamfer_distance
+
+    print("| run | tiles | seconds | CD x 1e5 (clean points' unit sphere) "
+          "| mean surface error (m) | near borders | interior |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     e = surface_error(noisy)
-    print(f"| noisy input | - | - | {e.mean():.4f} | {e[near].mean():.4f} | {e[~near].mean():.4f} |")
+    print(f"| noisy input | - | - | {chamfer_distance(noisy, clean) * 1e5:.3f} | {e.mean():.4f} | "
+          f"{e[near].mean():.4f} | {e[~near].mean():.4f} |")
+    cds = {}
     for name, (xyz, seconds, tiles) in runs.items():
         e = surface_error(xyz)
-        print(f"| {name} | {tiles} | {seconds:.1f} | {e.mean():.4f} | {e[near].mean():.4f} | "
-              f"{e[~near].mean():.4f} |")
+        cds[name] = chamfer_distance(xyz, clean)
+        print(f"| {name} | {tiles} | {seconds:.1f} | {cds[name] * 1e5:.3f} | {e.mean():.4f} | "
+              f"{e[near].mean():.4f} | {e[~near].mean():.4f} |")
     a, b = (surface_error(runs[k][0]).mean() for k in ("untiled", "tiled"))
-    print(f"tiled / untiled mean error: {b / a:.4f} ({int(near.sum()):,} points near borders)")
+    print(f"tiled / untiled: mean error {b / a:.4f}, Chamfer distance "
+          f"{cds['tiled'] / cds['untiled']:.4f} ({int(near.sum()):,} points near borders)")
+
+
+def extent(n: int, seed_k: float, noise: float) -> None:
+    """The same terrain whole and as its quarter (same density, half the extent): how much
+    the network's output on the quarter's interior depends on the cloud around it, under
+    the density rule (``network_normalization``, the default) and under the plain unit
+    sphere (``normalization=unit_sphere(...)``, before v0.2). Raw network (``guard=None``),
+    the shipped weights."""
+    import ipfn_fast
+    from ipfn_fast.geometry import median_patch_radius, network_normalization, unit_sphere
+
+    rng = np.random.default_rng(2)
+    side = float(np.sqrt(n / DENSITY))
+    xy = rng.uniform(0, side, (n, 2)) + np.array([4.9e5, 5.2e6])
+    u, v = xy[:, 0] - 4.9e5, xy[:, 1] - 5.2e6
+    z = 300.0 + 5 * np.sin(u / 23.0) * np.cos(v / 31.0) + 2 * np.sin(v / 7.0) + 0.01 * u
+    noisy = np.column_stack([xy, z]) + rng.normal(0, noise, (n, 3))
+    inner = (np.column_stack([u, v]) < side / 2).all(axis=1)
+    quarter = noisy[inner]
+    r = median_patch_radius(noisy)
+    # The quarter's interior: two patch radii from its inner borders.
+    core = (np.column_stack([u, v])[inner] < side / 2 - 2 * r).all(axis=1)
+    print(f"\n{n:,} terrain points ({side:.0f} m square, noise {noise} m) and its quarter "
+          f"({len(quarter):,} points); patch radius {r:.2f} m; seed_k {seed_k:g}; guard off")
+    print("| normalisation | scale whole (m) | scale quarter (m) | error in whole run (m) "
+          "| error in quarter run (m) | quarter / whole | mean |difference| (m) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    e0 = surface_error(quarter[core]).mean()
+    for name in ("density rule (default)", "unit sphere (v0.1)"):
+        outs, scales = [], []
+        for cloud in (noisy, quarter):
+            norm = (network_normalization(cloud) if name.startswith("density")
+                    else unit_sphere(cloud))
+            scales.append(norm.scale)
+            outs.append(ipfn_fast.denoise(cloud, guard=None, seed_k=seed_k, normalization=norm))
+        a, b = outs[0][inner][core], outs[1][core]
+        ea, eb = surface_error(a).mean(), surface_error(b).mean()
+        diff = np.linalg.norm(a - b, axis=1).mean()
+        print(f"| {name} | {scales[0]:.1f} | {scales[1]:.1f} | {ea:.4f} | {eb:.4f} | "
+              f"{eb / ea:.3f} | {diff:.4f} |", flush=True)
+    print(f"noisy input: {e0:.4f} m on the same {int(core.sum()):,} points")
 
 
 def dask_scaling(n: int, tile_points: int, seed_k: float, base: Path) -> None:
@@ -198,11 +248,17 @@ def main() -> None:
     parser.add_argument("--dask-scaling", type=float, default=None, metavar="N",
                         help="instead: N terrain points through Dask LocalClusters of 1 and "
                              "2 single-thread workers (the shipped weights), side by side")
+    parser.add_argument("--extent", type=float, default=None, metavar="N",
+                        help="instead: N terrain points whole and as their quarter, density "
+                             "rule against the unit sphere (the network's dependence on extent)")
     parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         src, dst, tiles, weights, seed_k = args.child
         child(src, dst, int(tiles), None if weights == "-" else weights, float(seed_k))
+        return
+    if args.extent:
+        extent(int(args.extent), args.seed_k, args.noise)
         return
     base = Path(args.workdir or tempfile.mkdtemp(prefix="bench_tiling_"))
     base.mkdir(parents=True, exist_ok=True)

@@ -2,13 +2,15 @@
 
     python scripts/eval_guard.py                       # default policy vs v0.1, guard off
     python scripts/eval_guard.py --weights v01=default,v3=runs/v3/weights.safetensors
+    python scripts/eval_guard.py --weights "" --caps "" --policy-lownoise v4=runs/v4_low/best.safetensors
 
 The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds) of the 6 evaluation meshes at
 10K points, Poisson-disk and scan-line samples, noise 0-2.5 %. ``auto`` is ``denoise``
 with its defaults (the shipped weights with ``guard="auto"``); every ``--weights`` entry is
 one ``denoise(..., model, guard=None)`` per cloud (precision ``auto``), then
 ``denoise``'s plain cap (pipeline.cap_displacement) at c = 1.5, 2, 3 applied to its
-displacements. Prints the CD of each variant per cloud and a
+displacements. ``auto NAME`` (``--policy-lownoise``) is the default policy with NAME's
+weights in place of the shipped ``lownoise`` (pipeline.LOW_NOISE_MODEL). Prints the CD of each variant per cloud and a
 table of means (x 1e5) with the number of shapes that came out worse than their input; at
 noise 0 (where any move is worse) the table gives the mean displacement in % of the
 unit-sphere radius instead (the issue's bound: 0.1 %).
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import ipfn_fast
 import numpy as np
+from ipfn_fast import pipeline
 from ipfn_fast.evaluate import evaluation_clouds, jet_method
 from ipfn_fast.geometry import unit_sphere
 from ipfn_fast.metrics import chamfer_distance
@@ -26,6 +29,20 @@ from ipfn_fast.noise import estimate_noise
 from ipfn_fast.pipeline import cap_displacement
 
 SHAPES = ("fertility", "m355", "cycloidal", "chair_model", "ADIS16480", "busted")
+
+
+def _weights_file(path: str) -> str:
+    """A loadable weights file: shipped names and model files as they are; a training
+    checkpoint (tensors + optimiser state) exported beside itself first."""
+    from ipfn_fast.train.checkpoint import export_checkpoint
+    from ipfn_fast.weights import load_model
+
+    try:
+        load_model(path)
+        return path
+    except (ValueError, KeyError, FileNotFoundError):
+        out = Path(path).with_suffix(".model.safetensors")
+        return str(export_checkpoint(path, out))
 
 
 def main() -> None:
@@ -36,12 +53,19 @@ def main() -> None:
     parser.add_argument("--samplings", default="poisson,scanline")
     parser.add_argument("--resolution", type=int, default=10000)
     parser.add_argument("--caps", default="1.5,2,3", help="plain caps to try ('' for none)")
+    parser.add_argument("--policy-lownoise", default="",
+                        help="comma list of NAME=WEIGHTS: also the default policy with these "
+                             "as its low-noise weights (column 'auto NAME'); a training "
+                             "checkpoint (best.safetensors) is exported first")
     parser.add_argument("--meshes", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
     args = parser.parse_args()
     weights = dict(item.split("=", 1) for item in args.weights.split(",") if item.strip())
     caps = [float(c) for c in args.caps.split(",") if c.strip()]
-    names = ["noisy", "jet k=12", "auto"] + [f"{w}{suffix}" for w in weights
+    candidates = {name: _weights_file(path) for name, path in
+                  (item.split("=", 1) for item in args.policy_lownoise.split(",") if item.strip())}
+    names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates)] + [
+        f"{w}{suffix}" for w in weights
                                               for suffix in ("", *(f" cap {c:g}" for c in caps))]
     meshes = sorted(p for p in args.meshes.iterdir() if p.stem in SHAPES)
     specs = [("gaussian", float(s)) for s in args.noise.split(",")]
@@ -50,6 +74,12 @@ def main() -> None:
     for c in evaluation_clouds(meshes, [args.resolution], specs, args.samplings.split(",")):
         sigma = estimate_noise(c.noisy) * unit_sphere(c.noisy).scale
         variants = {"noisy": c.noisy, "jet k=12": jet(c.noisy), "auto": ipfn_fast.denoise(c.noisy)}
+        for name, path in candidates.items():
+            pipeline.LOW_NOISE_MODEL = path
+            try:
+                variants[f"auto {name}"] = ipfn_fast.denoise(c.noisy)
+            finally:
+                pipeline.LOW_NOISE_MODEL = "lownoise"
         for name, model in weights.items():
             out = ipfn_fast.denoise(c.noisy, model, guard=None)
             variants[name] = out

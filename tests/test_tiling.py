@@ -285,6 +285,65 @@ def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkey
     assert len(estimates) == 2  # an explicit noise needs no estimate
 
 
+def test_scale_follows_density_not_extent_nor_tiling():
+    """network_normalization: a dense terrain and its quarter (same density, half the
+    extent) get the same scale, and so does the tiled plan's one-pass estimate of the whole;
+    a 10K-point object keeps its unit sphere (the paper's protocol is unchanged)."""
+    from ipfn_fast.geometry import (
+        MIN_PATCH_RADIUS,
+        median_patch_radius,
+        network_normalization,
+        unit_sphere,
+    )
+
+    _, whole = terrain(480_000, seed=3, noise=0.05, side=120.0)
+    quarter = whole[((whole[:, :2] - OFFSET[:2]) < 60.0).all(axis=1)]
+    assert 100_000 < len(quarter) < 140_000
+    spheres = [unit_sphere(c).scale for c in (whole, quarter)]
+    scales = [network_normalization(c).scale for c in (whole, quarter)]
+    assert spheres[0] / spheres[1] > 1.9  # the unit sphere follows the extent
+    assert scales[0] < 0.5 * spheres[0] and scales[1] < spheres[1]  # both dense: the rule
+    assert abs(scales[0] / scales[1] - 1) < 0.03
+    # 4000 x 1000-point patches of radius r cover the whole: r^2 = 1000 * area / (pi N).
+    expected = np.sqrt(1000 * 120.0**2 / (np.pi * len(whole)))
+    assert abs(median_patch_radius(whole) / expected - 1) < 0.05
+    # A planning sample of 1 in 8 rows reads the same radius.
+    sample = whole[::8]
+    r = median_patch_radius(sample, fraction=len(sample) / len(whole))
+    assert abs(r / MIN_PATCH_RADIUS / scales[0] - 1) < 0.03
+    rng = np.random.default_rng(0)
+    ball = rng.normal(size=(10_000, 3))
+    ball /= np.linalg.norm(ball, axis=1, keepdims=True)
+    norm = network_normalization(ball)
+    assert norm.scale == unit_sphere(ball).scale
+
+
+def test_dense_cloud_tiles_like_untiled(tmp_path):
+    """A terrain denser than the training clouds (the density rule sets the scale):
+    tiled (one scale for all tiles, from the planning sample, each tile centred on itself)
+    and untiled runs agree in quality, without seams."""
+    from ipfn_fast.geometry import network_normalization, unit_sphere
+
+    _, noisy = terrain(130_000, seed=4, noise=0.1)
+    assert network_normalization(noisy).scale < 0.9 * unit_sphere(noisy).scale
+    src = tmp_path / "dense.npy"
+    np.save(src, noisy)
+    opts = {"patch_size": 300, "seed_k": 1.5}
+    outs, tiles = {}, {}
+    for name, tile_points in (("whole", 10**9), ("tiled", 40_000)):
+        dst = tmp_path / f"{name}.npy"
+        tiles[name] = denoise_file(src, dst, tile_points=tile_points, **opts).tiles
+        outs[name] = np.load(dst)
+    assert tiles["whole"] == 1 and tiles["tiled"] >= 3
+    err = {name: height_error(out) for name, out in outs.items()}
+    assert err["whole"].mean() < 0.8 * height_error(noisy).mean()
+    assert abs(err["tiled"].mean() / err["whole"].mean() - 1) < 0.03
+    layout = tiling._plan(tiling.open_stream(src), 40_000, 300, 1, -1)[0]
+    near = _distance_to_borders(layout, noisy) < 1.0
+    assert near.sum() > 500
+    assert err["tiled"][near].mean() < 1.1 * err["tiled"][~near].mean()
+
+
 def test_lidar_like_terrain_stays_at_the_sensor_noise(tmp_path):
     """Airborne-LiDAR-like: 3 cm noise on a 60 m tile (0.07 % of the radius, below the
     training range). The default policy (guard "auto") keeps every move at the scale of the

@@ -155,6 +155,66 @@ def test_legacy_models_see_unscaled_patches(tiny_mesh, tmp_path):
     np.testing.assert_allclose(noisy, scaled * radius / PATCH_RADIUS, atol=1e-6)
 
 
+def test_clouds_denser_than_the_rule_are_seen_enlarged(tiny_mesh, tmp_path):
+    """Training applies the inference normalisation's density rule
+    (geometry.network_normalization): a flat 200K-point cloud, whose median 1000-point
+    patch is below MIN_PATCH_RADIUS of its unit sphere, is enlarged by the same factor as
+    at inference; a sparse cloud is left as it was."""
+    from ipfn_fast.geometry import network_normalization, unit_sphere
+
+    rng = np.random.default_rng(0)
+    flat = np.column_stack([rng.uniform(-1, 1, (200_000, 2)), np.zeros(200_000)])
+    np.save(tmp_path / "flat.npy", flat)
+    legacy = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16,
+                                decoder_widths=(8,), patch_radius=None)
+    cfg = T.TrainConfig(patch_size=1000, batch_size=1, patches_per_cloud=4, streams=1,
+                        precision="float32", scale_range=(1.0, 1.0))
+    bank = T.CloudBank([tmp_path / "flat.npy", tiny_mesh], resolutions=(400,),
+                       cache_dir=tmp_path / "cache")
+    trainer = T.Trainer(legacy, cfg, bank, tmp_path / "run")
+    sampler = trainer.sampler
+    dense, sparse = bank.clouds["poisson"]
+    factor = sampler._density_factor("poisson", 0, dense.astype(np.float64))
+    expected = unit_sphere(dense).scale / network_normalization(dense).scale
+    assert factor == pytest.approx(expected) and factor > 1.3
+    assert sampler._density_factor("poisson", 1, sparse.astype(np.float64)) == 1.0
+    # An instance of the dense cloud (scale augmentation off) reaches beyond the unit ball.
+    for i in range(8):
+        inst = sampler._instance(0, i)
+        if len(inst.clean) == len(dense):
+            assert np.linalg.norm(inst.clean, axis=1).max() == pytest.approx(factor, rel=1e-3)
+            break
+    else:
+        raise AssertionError("no instance of the dense cloud in 8 draws")
+
+
+def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
+    """--sigma-range, --low-share, --clean-share and --val-settings reach the run's
+    TrainConfig (saved in its checkpoint) and its log; bad values name the flag."""
+    from ipfn_fast import cli
+
+    val_mesh = tmp_path / "torus.obj"
+    trimesh.creation.torus(1.0, 0.4, major_sections=24, minor_sections=12).export(val_mesh)
+    out = tmp_path / "run"
+    code = cli.main(["train", "--meshes", str(tiny_mesh), "--val", str(val_mesh), "--out",
+                     str(out), "--resolutions", "400", "--patch-size", "64",
+                     "--batch-size", "1", "--steps", "1", "--val-every", "1", "--threads", "1",
+                     "--val-points", "400", "--precision", "float32", "--no-progress",
+                     "--sigma-range", "0.004,0.012", "--low-share", "0.5",
+                     "--clean-share", "0.2", "--val-settings", "scanline:0.003,poisson:0.005"])
+    assert code == 0
+    header = (out / "log.csv").read_text().splitlines()[0].split(",")
+    assert header[-2:] == ["val_cd_scanline@0.003", "val_cd_poisson@0.005"]
+    config = T.TrainConfig.from_dict(read_checkpoint(out / "checkpoint.safetensors")[1]["train_config"])
+    assert config.sigma_range == (0.004, 0.012)
+    assert (config.low_share, config.clean_share) == (0.5, 0.2)
+    capsys.readouterr()
+    for flag, value in (("--sigma-range", "0.01"), ("--val-settings", "poisson")):
+        assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
+                         flag, value]) == 2
+        assert flag in capsys.readouterr().err
+
+
 def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
     trainer = _trainer(tiny_mesh, tmp_path)
     noisy = torch.from_numpy(trainer.sampler.patch(0)[0])[None]

@@ -10,6 +10,14 @@ patch is scaled so that its farthest member lies at :data:`PATCH_RADIUS` from it
 That makes what the network sees independent of the cloud's global extent (a 1000-point
 patch of a 10 km LiDAR strip looks like a patch of a statuette) and of how a huge cloud is
 tiled. Torch-free.
+
+:func:`network_normalization` is what the shipped (unit-sphere) weights see: the unit
+sphere, unless the cloud is denser than any cloud of training, i.e. its median patch
+(distance to the P-th neighbour) is smaller than :data:`MIN_PATCH_RADIUS` of the unit
+sphere. Then the scale is set by that median patch instead (a LiDAR tile of 10 km, a 10M
+scan of a statue): what the network sees depends on the point density, not on the cloud's
+extent or on how it is tiled. Training applies the same rule to its clouds
+(:class:`ipfn_fast.train.data.CloudBank`).
 """
 
 from __future__ import annotations
@@ -18,13 +26,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PATCH_RADIUS", "Normalization", "patch_scales", "unit_sphere"]
+__all__ = ["DENSITY_PATCH", "MIN_PATCH_RADIUS", "PATCH_RADIUS", "Normalization", "median_patch_radius",
+           "network_normalization", "patch_scales", "unit_sphere"]
 
 #: Radius of a patch as the network sees it (unit-sphere units of the paper's protocol).
 #: It is the geometric mean of the radii of 1000-point patches of the training meshes
 #: sampled at 10K and 50K points (measured: 0.25; medians 0.41 at 10K, 0.19 at 50K), so a
 #: patch keeps the size the paper's normalisation gives it on a typical training cloud.
 PATCH_RADIUS = 0.25
+
+#: Smallest median patch radius (1000-point patches, fraction of the unit-sphere radius) a
+#: cloud is seen at by :func:`network_normalization`: the 5th percentile over the training
+#: clouds at 50K points (measured with :func:`median_patch_radius` on the 136 training
+#: clouds of each size: 0.045-0.28, median 0.148 at 50K; 0.096-0.63 at 10K). The
+#: development evaluation's clouds (10K and 50K points) all lie above it (0.11-0.47), so
+#: the rule leaves the paper's protocol exactly as it was.
+MIN_PATCH_RADIUS = 0.08
+#: Points of the patches that rule measures (the training patch size).
+DENSITY_PATCH = 1000
 
 
 @dataclass(frozen=True)
@@ -78,6 +97,69 @@ def unit_sphere(points, name: str = "points") -> Normalization:
         raise ValueError(f"{name} must not all be identical: the cloud has zero extent, so it "
                          "has no unit sphere")
     return Normalization(center, scale)
+
+
+def median_patch_radius(points, patch_size: int = 1000, fraction: float = 1.0,
+                        num_queries: int = 500, max_sample: int = 20_000,
+                        num_threads: int = -1) -> float:
+    """Median distance of a point to its ``patch_size``-th nearest neighbour (input units).
+
+    Computed on a regular subsample of at most ``max_sample`` rows (every s-th row), where
+    the P-th neighbour of the cloud is about the ``m = P * share``-th of the subsample
+    (``share`` = the subsample's share of the whole cloud, times ``fraction`` when
+    ``points`` is itself a sample of a larger cloud); m is rounded to an integer >= 1 and
+    the distance scaled by ``sqrt(P * share / m)`` (points of a surface: count grows as the
+    radius squared). Queries: ``num_queries`` regular rows of the subsample. Deterministic.
+
+    Args:
+        points: ``(N, 3)`` finite float array, N >= 2.
+        patch_size: P.
+        fraction: ``points``' share of the whole cloud (1 = the whole cloud).
+        num_queries, max_sample: sizes of the estimate.
+        num_threads: Rust threads, -1 = all cores.
+    """
+    from ipfn_fast import ops
+
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
+        raise ValueError(f"points must be an (N >= 2, 3) array, got shape {pts.shape}")
+    stride = max(1, -(-len(pts) // max_sample))
+    sample = pts[::stride]
+    share = fraction * len(sample) / len(pts)
+    expected = patch_size * share
+    m = int(min(len(sample) - 1, max(1, round(expected))))
+    # float32 in the KD-tree: subtract the offset first (UTM coordinates).
+    local = np.ascontiguousarray(sample - sample.min(axis=0), dtype=np.float32)
+    queries = np.ascontiguousarray(local[:: max(1, len(local) // num_queries)])
+    _, sq = ops.KDTree(local, num_threads).query(queries, m + 1)
+    radius = np.sqrt(sq[:, -1].astype(np.float64)) * np.sqrt(max(expected, 1e-12) / m)
+    return float(np.median(radius))
+
+
+def network_normalization(points, radius: float | None = None, num_threads: int = -1,
+                          name: str = "points") -> Normalization:
+    """The normalisation the network sees a cloud in: its :func:`unit_sphere`, except
+    where the cloud is denser than training's clouds: then a smaller scale (fewer input
+    units per network unit), at which its median :data:`DENSITY_PATCH`-point patch has
+    radius :data:`MIN_PATCH_RADIUS` (and ``unit`` extends beyond the unit ball). The rule
+    is about the point density, so it does not depend on the ``patch_size`` of a run.
+
+    Args:
+        points: ``(N, 3)`` finite float array, any units.
+        radius: the cloud's median patch radius (:func:`median_patch_radius` with
+            ``DENSITY_PATCH``) in input units, when known (a tiled run measures it once, on
+            its planning sample); None = measured here.
+        num_threads: Rust threads, -1 = all cores.
+        name: the argument's name for error messages.
+    """
+    norm = unit_sphere(points, name)
+    if radius is None:
+        if len(points) <= DENSITY_PATCH:
+            return norm  # fewer points than one patch: sparser than any training cloud
+        radius = median_patch_radius(points, DENSITY_PATCH, num_threads=num_threads)
+    if radius < MIN_PATCH_RADIUS * norm.scale:
+        return Normalization(norm.center, float(radius) / MIN_PATCH_RADIUS)
+    return norm
 
 
 def patch_scales(sq_dists: np.ndarray, patch_radius: float = PATCH_RADIUS) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ipfn_fast import ops
-from ipfn_fast.geometry import Normalization, patch_scales, unit_sphere
+from ipfn_fast.geometry import Normalization, network_normalization, patch_scales, unit_sphere
 from ipfn_fast.interop import foreign_cloud
 from ipfn_fast.nn.fast import FastIterativePFN
 from ipfn_fast.nn.model import IterativePFN
@@ -63,18 +63,23 @@ AUTO_GUARD_BELOW = 0.015
 #: ``default`` (same architecture, trained with the noise-balanced loss): at 0.1-0.5 % noise
 #: they leave 2.5-4.4x less excess CD, at 1-2.5 % ``default`` is better (README).
 AUTO_LOW_NOISE_BELOW = 0.0075
+#: The weights the policy switches to there (a shipped name or a path; evaluation scripts
+#: point it at a candidate to compare policies).
+LOW_NOISE_MODEL = "lownoise"
 #: Neighbours of the PCA normals of the projection.
 NORMAL_K = 16
 
 PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
 
 
-def normalize(points: np.ndarray) -> tuple[np.ndarray, Normalization]:
-    """Unit-sphere normalisation (:func:`ipfn_fast.geometry.unit_sphere`) in float64, then
-    one cast to float32.
+def normalize(points: np.ndarray, num_threads: int = -1) -> tuple[np.ndarray, Normalization]:
+    """The network's normalisation (:func:`ipfn_fast.geometry.network_normalization`: the
+    unit sphere, or a larger scale for clouds denser than training's) in float64, then one
+    cast to float32.
 
     Args:
         points: ``(N, 3)`` finite float array, any units.
+        num_threads: Rust threads, -1 = all cores.
 
     Returns:
         ``(unit (N, 3) float32, Normalization)``.
@@ -82,7 +87,7 @@ def normalize(points: np.ndarray) -> tuple[np.ndarray, Normalization]:
     Raises:
         ValueError: all points are identical (zero extent).
     """
-    norm = unit_sphere(points)
+    norm = network_normalization(points, num_threads=num_threads)
     return norm.apply(points).astype(np.float32), norm
 
 
@@ -470,10 +475,12 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             specification), instead of the estimate, for ``guard``. A tiled run
             (:func:`ipfn_fast.denoise_file`) passes one estimate for the whole cloud, so that
             neither the cap nor the choice of weights depends on the tiling.
-        normalization: None (each iteration normalises the cloud to its own unit sphere),
-            or the :class:`Normalization` to use instead: a tile of a larger cloud passes the
-            whole cloud's, so that a model without ``patch_radius`` sees its patches as in an
-            untiled run (:func:`ipfn_fast.denoise_file`).
+        normalization: None (each iteration normalises the cloud by
+            :func:`ipfn_fast.geometry.network_normalization`: its unit sphere, or for a
+            cloud denser than any of training the scale at which its median patch has
+            radius ``MIN_PATCH_RADIUS``), or the :class:`Normalization` to use instead: a
+            tile of a larger cloud passes the scale of the whole cloud, so that the network
+            sees its patches as in an untiled run (:func:`ipfn_fast.denoise_file`).
 
     Returns:
         Same type (numpy / torch, same device; Open3D / trimesh point cloud), dtype and
@@ -552,10 +559,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         sigma = (float(noise) if noise is not None
                  else estimate_noise(work) * unit_sphere(work).scale)
     # ... as a fraction of the radius of the sphere the network sees its patches in.
-    relative = sigma / (normalization or unit_sphere(work)).scale if sigma else 0.0
+    first_norm = normalization or network_normalization(work, num_threads=num_threads)
+    relative = sigma / first_norm.scale if sigma else 0.0
     chosen = model
     if policy and relative < AUTO_LOW_NOISE_BELOW:
-        chosen = "lownoise"
+        chosen = LOW_NOISE_MODEL
         network = resolve_model(chosen, fast=fast)
     network = network.to(device)
     net_dtype = resolve_precision(precision, device)
@@ -575,11 +583,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     else:
         project = False
         max_move = None if guard is None or guard == "auto" else float(guard) * sigma
-    for _ in range(int(niters)):
-        if normalization is None:
-            unit, norm = normalize(work)
+    for it in range(int(niters)):
+        if normalization is None and it > 0:
+            unit, norm = normalize(work, num_threads)
         else:
-            norm = normalization
+            norm = first_norm
             unit = norm.apply(work).astype(np.float32)
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),

@@ -20,13 +20,16 @@ point i). A cloud of at most ``tile_points`` points is read whole and denoised a
 
 The network sees the same patches whatever the tiling. With weights that have a
 ``ModelConfig.patch_radius`` every patch is scaled to its own radius (and the stitching
-weights are relative to it), so a tile's own normalisation only decides float rounding, and
-the result depends neither on the tiling nor on the cloud's extent. Weights without one
-(v0.1, trained on whole clouds in one unit sphere) get the whole cloud's unit sphere in every
-tile (measured in the bucketing pass), exactly as in an untiled run; their result then
-depends on the cloud's extent, as it always did. Tiles change which FPS seeds exist near
-their borders (the halo keeps border patches whole), which is why tiled and untiled runs
-agree in quality but not bit for bit.
+weights are relative to it), so a tile's own normalisation only decides float rounding.
+Weights without one (v0.1, trained on whole clouds in one unit sphere) get one scale for the
+whole cloud in every tile, :func:`ipfn_fast.geometry.network_normalization`'s: the cloud's
+unit sphere, or, for a cloud denser than any of training (every cloud large enough to be
+tiled, in practice), the scale at which its median patch (measured once, on the planning
+sample) has radius ``MIN_PATCH_RADIUS``. That scale depends on the point density, not on
+the cloud's extent nor on the tiling, and each tile is then centred on itself (float32
+rounding at the tile's extent). Tiles change which FPS seeds exist near their borders (the
+halo keeps border patches whole), which is why tiled and untiled runs agree in quality but
+not bit for bit.
 
 Memory is bounded by one tile (its points, halo, and patch tensors) and one chunk of rows;
 the work directory needs about 33 bytes per point (times the halo overhead) plus 32 bytes per
@@ -286,11 +289,16 @@ def run_tile(work_dir: str, tile: int, options: dict, count: int,
     opts["return_mask"] = True
     config = resolve_model(opts.get("model"), fast=opts.get("fast", True)).config
     k = config.k
-    if config.patch_radius is None:
-        # Patches in the whole cloud's unit sphere, as the weights were trained and as an
-        # untiled run sees them.
-        sphere = json.loads((work / "normalization.json").read_text())
-        opts["normalization"] = Normalization(np.asarray(sphere["center"]), sphere["scale"])
+    if config.patch_radius is None and len(xyz):
+        # Patches at the whole cloud's scale, as an untiled run sees them. Where the density
+        # rule set that scale (the cloud is denser than training's: unit coordinates beyond
+        # the unit ball), the tile's own centre keeps float32 rounding at the tile's extent;
+        # else the whole cloud's unit sphere, exactly as untiled.
+        norm = json.loads((work / "normalization.json").read_text())
+        center = np.asarray(norm["center"])
+        if norm["scale"] < norm.get("sphere", norm["scale"]):
+            center = (xyz.min(axis=0) + xyz.max(axis=0)) / 2.0
+        opts["normalization"] = Normalization(center, norm["scale"])
     smoothed = outliers = 0
     if len(xyz) >= k + 1 and (np.ptp(xyz, axis=0) > 0).any():
         out, mask = denoise(xyz, **opts)
@@ -430,6 +438,11 @@ def _plan(stream: CloudStream, tile_points: int, patch_size: int, niters: int,
                                  niters, num_threads)
     core = layout.assign(sample)
     halo_rows, _ = layout.halo_members(sample, core)
+    # The density rule of the network's normalisation, measured once on the whole cloud.
+    from ipfn_fast.geometry import DENSITY_PATCH, median_patch_radius
+
+    radius = (median_patch_radius(sample, DENSITY_PATCH, fraction=len(sample) / finite_count,
+                                  num_threads=num_threads) if len(sample) > 1 else None)
     noise = None
     if want_noise:
         from ipfn_fast.geometry import unit_sphere
@@ -438,13 +451,18 @@ def _plan(stream: CloudStream, tile_points: int, patch_size: int, niters: int,
         # One estimate for the whole cloud (the sample depends only on the file), so that
         # the guard's cap is the same in every tile and for every tile size.
         noise = estimate_noise(sample, num_threads=num_threads) * unit_sphere(sample).scale
-    return layout, finite_count, len(halo_rows) / max(1, len(sample)), (lo + hi) / 2.0, noise
+    return (layout, finite_count, len(halo_rows) / max(1, len(sample)), (lo + hi) / 2.0, noise,
+            radius)
 
 
-def _bucket(stream: CloudStream, layout: TileLayout, work: Path, center: np.ndarray) -> None:
+def _bucket(stream: CloudStream, layout: TileLayout, work: Path, center: np.ndarray,
+            radius: float | None) -> None:
     """Pass 2: every finite point into its tile's file (core) and its halo tiles' files;
-    and the whole cloud's unit sphere (``center`` = bounding-box midpoint from pass 1, the
-    scale measured here), written last: ``normalization.json`` marks the pass done."""
+    and the whole cloud's normalisation, written last (``normalization.json`` marks the
+    pass done): its unit sphere (``center`` = bounding-box midpoint from pass 1, ``sphere``
+    = the radius measured here) and the network's ``scale``
+    (:func:`ipfn_fast.geometry.network_normalization` with the planning sample's median
+    patch ``radius``)."""
     tiles_dir = work / "tiles"
     if tiles_dir.exists():
         shutil.rmtree(tiles_dir)  # a bucketing pass that did not finish
@@ -472,8 +490,12 @@ def _bucket(stream: CloudStream, layout: TileLayout, work: Path, center: np.ndar
         for t in np.flatnonzero(np.diff(cuts)):
             with open(_tile_paths(work, int(t))[0], "ab") as fh:
                 rec[cuts[t]:cuts[t + 1]].tofile(fh)
+    from ipfn_fast.geometry import MIN_PATCH_RADIUS
+
+    sphere = math.sqrt(far)
+    scale = min(sphere, radius / MIN_PATCH_RADIUS) if radius else sphere
     with atomic_write(work / "normalization.json", binary=False) as fh:
-        json.dump({"center": [float(c) for c in center], "scale": math.sqrt(far)}, fh)
+        json.dump({"center": [float(c) for c in center], "sphere": sphere, "scale": scale}, fh)
 
 
 def _assemble(stream: CloudStream, layout: TileLayout, work: Path, dst: Path,
@@ -660,13 +682,14 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         finite_count = int(manifest["finite"])
         center = np.asarray(manifest["center"])
         noise = manifest.get("noise")
+        radius = manifest.get("patch_radius")
     else:
         # The noise level decides the guard's cap and, for the shipped weights' default
         # policy (guard "auto"), the weights and the projection: one estimate for all tiles.
         guard = options.get("guard", "auto")
         want_noise = (options.get("noise") is None and guard is not None
                       and (guard != "auto" or options.get("model") is None))
-        layout, finite_count, halo_share, center, noise = _plan(
+        layout, finite_count, halo_share, center, noise, radius = _plan(
             stream, int(tile_points), patch_size, niters, int(options.get("num_threads", -1)),
             want_noise)
         work_bytes = int(finite_count * (_BUCKET.itemsize * (1 + halo_share) + _RESULT.itemsize))
@@ -675,11 +698,12 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         (work / "results").mkdir()
         with atomic_write(manifest_path, binary=False) as fh:
             json.dump({"job": key, "layout": layout.to_json(), "finite": finite_count,
-                       "halo_share": halo_share, "center": center.tolist(), "noise": noise}, fh)
+                       "halo_share": halo_share, "center": center.tolist(), "noise": noise,
+                       "patch_radius": radius}, fh)
     if noise is not None:  # the whole cloud's estimate, for every tile's guard
         options = {**options, "noise": float(noise)}
     if not (work / "normalization.json").exists():
-        _bucket(stream, layout, work, center)
+        _bucket(stream, layout, work, center, radius)
     todo = [t for t in range(layout.num_tiles) if not _tile_paths(work, t)[2].exists()]
     resumed = layout.num_tiles - len(todo)
     earlier = [_facts(work, t) for t in range(layout.num_tiles) if t not in set(todo)]

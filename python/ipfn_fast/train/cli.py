@@ -48,6 +48,16 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--balance-floor", type=float, default=0.002,
                         help="with --loss-balance noise: noise std (fraction of the unit "
                              "sphere) below which patches weigh the same (default 0.002)")
+    parser.add_argument("--sigma-range", default=None,
+                        help="LO,HI: main noise std range (fraction of the unit sphere; "
+                             "default 0.005,0.03)")
+    parser.add_argument("--low-share", type=float, default=None,
+                        help="share of instances with low, log-uniform noise (default 0.3)")
+    parser.add_argument("--clean-share", type=float, default=None,
+                        help="share of noise-free instances (default 0.1)")
+    parser.add_argument("--val-settings", default=None,
+                        help="SAMPLING:NOISE,...: validation settings (default "
+                             "poisson:0.015,scanline:0.0025)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -59,6 +69,32 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--export", default=None, help="write final weights here (.safetensors)")
     parser.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def _noise_options(args: argparse.Namespace) -> dict:
+    """The TrainConfig fields of the noise and validation flags that were given."""
+    out: dict = {}
+    if args.sigma_range is not None:
+        try:
+            lo, hi = (float(v) for v in str(args.sigma_range).split(","))
+        except ValueError:
+            raise ValueError(f"--sigma-range must be LO,HI, got {args.sigma_range!r}") from None
+        out["sigma_range"] = (lo, hi)
+    if args.low_share is not None:
+        out["low_share"] = args.low_share
+    if args.clean_share is not None:
+        out["clean_share"] = args.clean_share
+    if args.val_settings is not None:
+        settings = []
+        for item in str(args.val_settings).split(","):
+            sampling, _, noise = item.partition(":")
+            try:
+                settings.append((sampling.strip(), float(noise)))
+            except ValueError:
+                raise ValueError(f"--val-settings must be SAMPLING:NOISE,..., "
+                                 f"got {args.val_settings!r}") from None
+        out["val_settings"] = tuple(settings)
+    return out
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -108,6 +144,9 @@ def run_from_args(args: argparse.Namespace) -> int:
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})
+    noise_options = _noise_options(args)
+    if noise_options:
+        train_config = TrainConfig.from_dict({**train_config.to_dict(), **noise_options})
     resolutions = tuple(int(r) for r in args.resolutions.split(","))
     cache = Path(args.out) / "cache"
     bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed, samplings=samplings)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ipfn_fast import ops
-from ipfn_fast.geometry import PATCH_RADIUS, patch_scales, unit_sphere
+from ipfn_fast.geometry import PATCH_RADIUS, network_normalization, patch_scales, unit_sphere
 from ipfn_fast.train.config import SAMPLINGS, TrainConfig
 
 __all__ = [
@@ -200,6 +200,7 @@ class PatchSampler:
         self.config = config
         self.patch_radius = patch_radius
         self._instances: dict[int, tuple[int, _Instance]] = {}
+        self._density: dict[tuple[str, int], float] = {}
         weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
         if not any(w > 0 for w in weights.values()):
             # A bank of one pattern (e.g. point-cloud sources): use what there is.
@@ -216,7 +217,12 @@ class PatchSampler:
         rng = rng_for(cfg.seed, RNG_CLOUD, instance_id)
         sampling = self._samplings[rng.choice(len(self._samplings), p=self._sampling_p)]
         pool = self.bank.clouds[sampling]
-        clean = pool[rng.integers(len(pool))].astype(np.float64)
+        which = int(rng.integers(len(pool)))
+        clean = pool[which].astype(np.float64)
+        if self.patch_radius is None:
+            # The inference normalisation's density rule: a cloud denser than
+            # MIN_PATCH_RADIUS allows is seen enlarged (network_normalization).
+            clean *= self._density_factor(sampling, which, clean)
         scale = rng.uniform(*cfg.scale_range)
         clean = (clean @ random_rotation(rng).T) * scale
         sigma0 = draw_sigma(rng, cfg) * scale
@@ -225,6 +231,16 @@ class PatchSampler:
         inst = _Instance(noisy32, clean32, float(sigma0), ops.KDTree(noisy32), ops.KDTree(clean32))
         self._instances[stream] = (instance_id, inst)
         return inst
+
+    def _density_factor(self, sampling: str, which: int, clean: np.ndarray) -> float:
+        """Factor from the bank's unit sphere to :func:`network_normalization` (1 for all
+        but the densest clouds), cached per cloud."""
+        key = (sampling, which)
+        if key not in self._density:
+            sphere = unit_sphere(clean).scale
+            net = network_normalization(clean, num_threads=1).scale
+            self._density[key] = float(sphere / net)
+        return self._density[key]
 
     def patch(self, index: int):
         """Patch pair number ``index``: ``(noisy (P,3), clean (1.2P,3), weights (P,), sigma0)``,
