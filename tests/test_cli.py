@@ -37,6 +37,18 @@ def organized_pcd(tmp_path):
     return write_points(tmp_path / "in.pcd", cloud)
 
 
+def test_niters_defaults_to_auto_and_rejects_bad_values(tmp_path, fake, organized_pcd, capsys):
+    out = tmp_path / "auto.pcd"
+    assert cli.main(["denoise", str(organized_pcd), str(out), "--patch-size", "20",
+                     "--no-progress"]) == 0
+    assert fake.kwargs["niters"] == "auto"
+    capsys.readouterr()
+    for bad in ("0", "twice"):
+        assert cli.main(["denoise", str(organized_pcd), str(tmp_path / "x.pcd"),
+                         "--niters", bad]) == 2
+        assert "--niters" in capsys.readouterr().err
+
+
 def test_denoise_keeps_nan_rows_and_attributes(tmp_path, fake, organized_pcd, capsys):
     out = tmp_path / "out.pcd"
     args = ["denoise", str(organized_pcd), str(out), "--niters", "2", "--patch-size", "20",
@@ -146,6 +158,23 @@ def test_info(tmp_path, written_pcd, capsys):
     assert "points:     50" in out and "gps_time: float64" in out and "point format 3" in out
     assert "bounds min: 630000.000000 4830000.000000" in out
     assert "offsets [630000.0, 4830000.0, 0.0]" in out and "version 1.2" in out
+
+
+def test_eval_bilateral_baseline_with_best_k(tmp_path, mesh_dir, capsys):
+    """CGAL bilateral smoothing as a baseline: one row per k and a best-k row, like jet;
+    it smooths (lower CD than the noisy input at 2 %) and keeps row order (P2M defined)."""
+    out = tmp_path / "bil"
+    assert cli.main(["eval", "--meshes", str(mesh_dir), "--resolutions", "2000",
+                     "--noise", "gaussian:0.02", "--methods", "bilateral,noisy",
+                     "--bilateral-k", "8,24", "--out", str(out), "--quiet"]) == 0
+    table = capsys.readouterr().out
+    for row in ("bilateral k=8", "bilateral k=24", "bilateral (best k)"):
+        assert row in table
+    means = json.loads((out / "results.json").read_text())["means"]
+    setting = "2K gaussian 2%"
+    cds = {k: means[f"bilateral k={k}"][setting]["cd"] for k in (8, 24)}
+    assert means["bilateral (best k)"][setting]["cd"] == min(cds.values())
+    assert min(cds.values()) < means["noisy"][setting]["cd"]
 
 
 def test_eval_writes_tables_and_figures(tmp_path, mesh_dir, capsys):

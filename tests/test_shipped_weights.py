@@ -124,18 +124,68 @@ def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, mo
     noisy = add_noise(clean, "gaussian", 0.02, seed=5)
     for level, weights, proj in ((0.003, "lownoise", 1), (0.01, None, 1), (0.02, None, 0)):
         chosen.clear(), projected.clear()
-        out = ipfn_fast.denoise(noisy, noise=level * radius)
+        out = ipfn_fast.denoise(noisy, noise=level * radius, niters=1)
         assert chosen[-1] == weights and len(projected) == proj, level
         if proj:
             cap = pipeline.auto_cap(level) * level * radius
             assert np.linalg.norm(out - noisy, axis=1).max() <= cap * (1 + 1e-9)
     # Above the thresholds "auto" is exactly the network's output.
-    np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=0.02 * radius),
+    np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=0.02 * radius, niters=1),
                                   ipfn_fast.denoise(noisy, guard=None))
     # With another model "auto" is no guard.
     model = ipfn_fast.load_model("default")
     np.testing.assert_array_equal(ipfn_fast.denoise(noisy, model, noise=1e-6),
                                   ipfn_fast.denoise(noisy, model, guard=None))
+
+
+def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface, monkeypatch):
+    """niters="auto" (default): a second pass of the whole policy when the first pass's
+    output still reads between AUTO_REPEAT_ABOVE and _BELOW, deciding from that residual (so it equals
+    denoise applied to denoise's output); a lightly noisy cloud gets one pass; a user model
+    or guard=None one pass."""
+    from ipfn_fast import pipeline
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import estimate_noise
+
+    clean = surface[2]
+    passes = []
+    real = pipeline._policy_passes
+    monkeypatch.setattr(pipeline, "_policy_passes",
+                        lambda work, **kw: (passes.append(kw["noise"]), real(work, **kw))[1])
+    noisy = add_noise(clean, "gaussian", 0.025, seed=7)
+    out = ipfn_fast.denoise(noisy)
+    assert len(passes) == 2 and passes[0] is None
+    once = ipfn_fast.denoise(noisy, niters=1)
+    residual = estimate_noise(once)
+    assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
+    assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
+    np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1))
+    passes.clear()
+    light = add_noise(clean, "gaussian", 0.003, seed=8)
+    ipfn_fast.denoise(light)
+    assert len(passes) == 1
+    for kwargs in ({"guard": None}, {"model": ipfn_fast.load_model("default")}):
+        passes.clear()
+        ipfn_fast.denoise(noisy, **kwargs)
+        assert len(passes) == 1, kwargs
+    # The rule itself: a second pass only for residuals between the two thresholds (above,
+    # the reading is structure the estimator takes for noise).
+    import ipfn_fast.noise as noise_module
+
+    for reading, expected in ((0.002, 1), (0.008, 2), (0.03, 1)):
+        monkeypatch.setattr(noise_module, "estimate_noise", lambda *a, r=reading, **k: r)
+        passes.clear()
+        ipfn_fast.denoise(light)
+        assert len(passes) == expected, reading
+    # An input that reads above the training noise (3 %) gets one pass, whatever its output
+    # reads (structure read as noise, e.g. inner faces).
+    readings = iter([0.035, 0.008])
+    monkeypatch.setattr(noise_module, "estimate_noise", lambda *a, **k: next(readings))
+    passes.clear()
+    ipfn_fast.denoise(light)
+    assert len(passes) == 1
+    with pytest.raises(ValueError, match="niters"):
+        ipfn_fast.denoise(noisy, niters="twice")
 
 
 def test_auto_cap_grows_with_the_noise_level():

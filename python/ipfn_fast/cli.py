@@ -117,6 +117,19 @@ def _guard(text: str) -> str | float:
     return value
 
 
+def _niters(text: str) -> str | int:
+    """``--niters``: "auto" or an integer >= 1."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _guard_option(value: str | float) -> str | float | None:
     return None if value == "off" else value
 
@@ -359,8 +372,9 @@ def _cmd_eval(args) -> int:
         raise CliError(f"--sampling must be among {', '.join(SAMPLINGS)}; got {args.sampling!r}")
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     jet_ks = _int_list(args.jet_k, "--jet-k")
+    bilateral_ks = _int_list(args.bilateral_k, "--bilateral-k")
     try:
-        methods = build_methods(names, jet_ks, args.weights)
+        methods = build_methods(names, jet_ks, args.weights, bilateral_ks)
     except ImportError as err:
         raise CliError(str(err)) from None
     except ValueError as err:
@@ -426,7 +440,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--example", action="store_true", help="use the bundled noisy example as IN")
     d.add_argument("--save-example", metavar="NOISY", default=None,
                    help="with --example: also write the bundled noisy input to NOISY")
-    d.add_argument("--niters", type=int, default=1, help="outer iterations (default 1)")
+    d.add_argument("--niters", type=_niters, default="auto", metavar="auto|N",
+                   help="outer iterations: auto (default: again while the output still reads "
+                        "noisy, at most 2 passes) or a number")
     d.add_argument("--patch-size", type=int, default=1000, help="points per patch (default 1000)")
     d.add_argument("--seed-k", type=float, default=None,
                    help="patch oversampling: each point lies in about this many patches "
@@ -480,8 +496,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="comma-separated sampling patterns: poisson (the paper's), uniform, "
                         "uneven, scanline")
     e.add_argument("--noise", default="gaussian:0.01,gaussian:0.02,gaussian:0.025")
-    e.add_argument("--methods", default="ipfn,jet,noisy")
+    e.add_argument("--methods", default="ipfn,jet,noisy",
+                   help="comma-separated: ipfn, jet, bilateral, noisy")
     e.add_argument("--jet-k", default="24", help="comma-separated k values for jet smoothing")
+    e.add_argument("--bilateral-k", default="24",
+                   help="comma-separated k values for CGAL bilateral smoothing")
     e.add_argument("--weights", default=None, help="IterativePFN weights (default: bundled)")
     e.add_argument("--shapes", default=None, help="comma-separated mesh names (file stems)")
     e.add_argument("--out", default=None, help="directory for JSON and CSV results")

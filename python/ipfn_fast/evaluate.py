@@ -35,6 +35,7 @@ __all__ = [
     "EvalRecord",
     "EvalResults",
     "Method",
+    "bilateral_method",
     "build_methods",
     "evaluate",
     "format_table",
@@ -82,6 +83,40 @@ def jet_method(k: int) -> Method:
     return smooth
 
 
+def bilateral_method(k: int, iterations: int = 3, sharpness_angle: float = 30.0) -> Method:
+    """CGAL ``bilateral_smooth_point_set`` with ``k`` neighbours: normals by
+    ``jet_estimate_normals`` (same k), then ``iterations`` passes (CGAL's example runs 3)
+    at ``sharpness_angle`` degrees (CGAL's default, 30), which keeps sharp edges.
+
+    Raises:
+        ImportError: ``cgal`` is not installed; the message says how to install it.
+    """
+    try:
+        from CGAL.CGAL_Kernel import Point_3
+        from CGAL.CGAL_Point_set_3 import Point_set_3
+        from CGAL.CGAL_Point_set_processing_3 import (
+            bilateral_smooth_point_set,
+            jet_estimate_normals,
+        )
+    except ImportError as err:
+        raise ImportError(f"{JET_INSTALL_HINT} ({err})") from None
+    if int(k) < 3:
+        raise ValueError(f"bilateral k must be >= 3 neighbours; got {k}")
+
+    def smooth(points: np.ndarray) -> np.ndarray:
+        cloud = Point_set_3()
+        for p in np.asarray(points, dtype=np.float64).tolist():
+            cloud.insert(Point_3(*p))
+        cloud.add_normal_map()
+        jet_estimate_normals(cloud, int(k))
+        for _ in range(int(iterations)):
+            bilateral_smooth_point_set(cloud, int(k), 0.0, float(sharpness_angle))
+        # Point_set_3 keeps insertion order, so row i is still point i.
+        return np.array([[p.x(), p.y(), p.z()] for p in cloud.points()], dtype=np.float64)
+
+    return smooth
+
+
 def ipfn_method(weights: str | None = None, **denoise_kwargs) -> Method:
     """IterativePFN through ``ipfn_fast.denoise`` (bundled weights when ``weights`` is None)."""
     import ipfn_fast
@@ -99,8 +134,10 @@ def build_methods(
     names: Sequence[str] = ("ipfn", "jet", "noisy"),
     jet_ks: Sequence[int] = (24,),
     weights: str | None = None,
+    bilateral_ks: Sequence[int] = (24,),
 ) -> dict[str, Method]:
-    """The CLI's method set: ``ipfn``, ``noisy`` and ``jet`` (one entry per k: ``jet k=24``)."""
+    """The CLI's method set: ``ipfn``, ``noisy``, ``jet`` (one entry per k: ``jet k=24``)
+    and ``bilateral`` (likewise: ``bilateral k=24``)."""
     methods: dict[str, Method] = {}
     for name in names:
         if name == "noisy":
@@ -108,10 +145,13 @@ def build_methods(
         elif name == "jet":
             for k in jet_ks:
                 methods[f"jet k={int(k)}"] = jet_method(int(k))
+        elif name == "bilateral":
+            for k in bilateral_ks:
+                methods[f"bilateral k={int(k)}"] = bilateral_method(int(k))
         elif name == "ipfn":
             methods["ipfn"] = ipfn_method(weights)
         else:
-            raise ValueError(f"unknown method {name!r}; choose from ipfn, jet, noisy")
+            raise ValueError(f"unknown method {name!r}; choose from ipfn, jet, bilateral, noisy")
     return methods
 
 
@@ -185,15 +225,16 @@ def _means(records: list[EvalRecord], methods: list[str], settings: list[str]):
                     # Shapes that come out with a higher CD than their input ("harm").
                     means[m][s]["worse"] = int(sum(r.cd > noisy[r.shape] for r in rows
                                                    if r.shape in noisy))
-    jets = [m for m in methods if m.startswith("jet k=")]
-    if len(jets) > 1:
-        best: dict[str, dict[str, float]] = {}
-        for s in settings:
-            scored = [(means[m][s]["cd"], m) for m in jets if s in means[m]]
-            if scored:
-                _, m = min(scored)
-                best[s] = dict(means[m][s], k=int(m.split("=")[1]))
-        means["jet (best k)"] = best
+    for family in ("jet", "bilateral"):
+        ks = [m for m in methods if m.startswith(f"{family} k=")]
+        if len(ks) > 1:
+            best: dict[str, dict[str, float]] = {}
+            for s in settings:
+                scored = [(means[m][s]["cd"], m) for m in ks if s in means[m]]
+                if scored:
+                    _, m = min(scored)
+                    best[s] = dict(means[m][s], k=int(m.split("=")[1]))
+            means[f"{family} (best k)"] = best
     return means
 
 
@@ -231,7 +272,7 @@ def format_table(results: EvalResults) -> str:
     if "noisy" in results.means:
         harm = []
         for m in rows:
-            if m in ("noisy", "jet (best k)"):
+            if m in ("noisy", "jet (best k)", "bilateral (best k)"):
                 continue
             cells = [results.means[m].get(s) for s in results.settings]
             harm.append([m, *("-" if c is None else

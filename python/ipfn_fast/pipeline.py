@@ -66,6 +66,23 @@ AUTO_LOW_NOISE_BELOW = 0.0075
 #: The weights the policy switches to there (a shipped name or a path; evaluation scripts
 #: point it at a candidate to compare policies).
 LOW_NOISE_MODEL = "lownoise"
+#: ``niters="auto"``: another pass of the whole policy where the output's estimated noise
+#: (fraction of the radius) reads between these two. Chosen on the validation meshes (m60,
+#: trim-star at 10K-50K points, 1-2.5 % noise, Poisson-disk and scan lines): outputs that
+#: read 0.10-0.35 % gained nothing from a second pass (CD -0.1 to +3 %), those that read
+#: 0.43 % and more gained 5-46 %. One pass left at most 1.45 % there (2.5 % input noise, the
+#: top of the protocol); an output that still reads above 1.6 % holds structure that the
+#: estimator takes for noise (thin parts, inner faces: chair_model, cycloidal), where a
+#: second pass measured harm on the evaluation meshes (README "External iterations").
+AUTO_REPEAT_ABOVE = 0.004
+AUTO_REPEAT_BELOW = 0.016
+#: ... and only where the input read below this: the top of the training noise (3 %; the
+#: validation inputs read at most 2.77 %). Inputs that read more are beyond what the weights
+#: learnt, or structure read as noise (cycloidal's inner faces read 3.4 % at 1 % noise, and a
+#: second pass on its output measured +31 % CD on the evaluation meshes).
+AUTO_REPEAT_INPUT_BELOW = 0.03
+#: At most this many passes with ``niters="auto"`` (a third was not measured).
+AUTO_MAX_PASSES = 2
 #: Neighbours of the PCA normals of the projection.
 NORMAL_K = 16
 
@@ -399,8 +416,68 @@ def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int
     return union[keep]
 
 
+def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noise,
+                   niters: int, normalization: Normalization | None, patch_size: int,
+                   seed_k: float, stitching: bool, weight_support: float,
+                   device: torch.device, batch_size: int | None, num_threads: int,
+                   progress: bool, precision: str, fast: bool) -> tuple[np.ndarray, float]:
+    """``niters`` passes of :func:`denoise` over the finite, non-outlier rows ``work``
+    (``(M, 3)`` float64, input units) with one decision of the policy: the noise estimate,
+    the weights, the projection and the cap are chosen once, before the first pass.
+    Returns the filtered rows and the noise level the decision used (fraction of the
+    network's scale; 0 where no level was needed)."""
+    # The do-no-harm policy needs the noise level before the weights are chosen.
+    sigma = 0.0  # the noise std in the units of the points
+    if policy or (guard is not None and guard != "auto"):
+        from ipfn_fast.noise import estimate_noise
+
+        sigma = (float(noise) if noise is not None
+                 else estimate_noise(work) * unit_sphere(work).scale)
+    # ... as a fraction of the radius of the sphere the network sees its patches in.
+    first_norm = normalization or network_normalization(work, num_threads=num_threads)
+    relative = sigma / first_norm.scale if sigma else 0.0
+    chosen = model
+    if policy and relative < AUTO_LOW_NOISE_BELOW:
+        chosen = LOW_NOISE_MODEL
+        network = resolve_model(chosen, fast=fast)
+    network = network.to(device)
+    net_dtype = resolve_precision(precision, device)
+    if isinstance(network, FastIterativePFN) and network.dtype != net_dtype:
+        if chosen is None or isinstance(chosen, (str, os.PathLike)):  # cached per precision
+            from ipfn_fast.weights import resolve_weights_path
+
+            network = _load_fused(_model_cache_key(resolve_weights_path(chosen)), net_dtype)
+            network = network.to(device)
+        else:
+            network = network.with_precision(net_dtype)
+
+    # Projection onto the normals (policy only) and the cap on every move (input units).
+    if policy:
+        project = relative < AUTO_GUARD_BELOW
+        max_move = auto_cap(relative) * sigma if project else None
+    else:
+        project = False
+        max_move = None if guard is None or guard == "auto" else float(guard) * sigma
+    for it in range(int(niters)):
+        if normalization is None and it > 0:
+            unit, norm = normalize(work, num_threads)
+        else:
+            norm = first_norm
+            unit = norm.apply(work).astype(np.float32)
+        filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
+                                 stitching=stitching, weight_support=float(weight_support),
+                                 device=device, batch_size=batch_size,
+                                 num_threads=num_threads, progress=progress, dtype=net_dtype)
+        if project and stitching:
+            filtered = project_on_normals(unit, filtered, num_threads=num_threads)
+        moved = norm.restore(filtered)
+        work = moved if max_move is None else cap_displacement(work, moved, max_move)
+
+    return work, relative
+
+
 def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: float = DEFAULT_SEED_K,
-            niters: int = 1, stitching: bool = True, device: str | torch.device | None = None,
+            niters: int | str = "auto", stitching: bool = True, device: str | torch.device | None = None,
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
             nan_policy: str = "raise", weight_support: float = PAPER_SUPPORT,
             fast: bool = True, precision: str = "auto", outliers: Any = None,
@@ -429,7 +506,17 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         seed_k: patch oversampling factor: every point lies in about ``seed_k`` patches
             (default 4; the paper's 6 costs 1.5x the time for a 0.3-0.9 % lower mean CD on
             the development split, README "Speed against quality").
-        niters: external iterations: rerun the whole pipeline on its own output.
+        niters: external iterations. An integer n: the whole pipeline n times on its own
+            output, with one decision of the policy (noise, weights, cap). ``"auto"``
+            (default): with the default policy (``guard="auto"``, shipped weights) the
+            output's noise is estimated after the first pass, and where it still reads
+            between ``AUTO_REPEAT_ABOVE`` and ``AUTO_REPEAT_BELOW`` (0.4-1.6 % of the
+            radius) the whole policy runs again on the output, deciding anew from that
+            residual (``AUTO_MAX_PASSES`` = 2), provided the input read below
+            ``AUTO_REPEAT_INPUT_BELOW`` (3 %, the top of the training noise); otherwise
+            one pass. Measured on the validation meshes (README "External
+            iterations"): clean or lightly noisy outputs stop after one pass, 2-2.5 %
+            noise at 30K-50K points gets 30-45 % lower CD from the second.
         stitching: False = the paper's ablation: filter all patches, then FPS-downsample the
             union of all outputs back to N points. Row i is then *not* point i.
         device: where the network runs; None = CUDA when available, else the CPU. Patching
@@ -507,8 +594,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                          f"got {precision!r}")
     if nan_policy not in ("raise", "keep"):
         raise ValueError(f"nan_policy must be 'raise' or 'keep', got {nan_policy!r}")
-    if isinstance(niters, bool) or not isinstance(niters, (int, np.integer)) or niters < 1:
-        raise ValueError(f"niters must be an integer >= 1, got {niters!r}")
+    if niters != "auto" and (isinstance(niters, bool) or not isinstance(niters, (int, np.integer))
+                             or niters < 1):
+        raise ValueError(f"niters must be 'auto' or an integer >= 1, got {niters!r}")
     if not (isinstance(seed_k, (int, float, np.integer, np.floating)) and seed_k > 0):
         raise ValueError(f"seed_k must be a positive number, got {seed_k!r}")
     if not (isinstance(weight_support, (int, float)) and math.isfinite(weight_support)
@@ -550,53 +638,31 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     tensors = [*network.parameters(), *network.buffers()]
     if network is model and any(t.device != device for t in tensors):
         network = copy.deepcopy(network)
-    # The do-no-harm policy needs the noise level before the weights are chosen.
     policy = guard == "auto" and model is None
-    sigma = 0.0  # the noise std in the units of the points
-    if policy or (guard is not None and guard != "auto"):
+    run = functools.partial(
+        _policy_passes, network=network, model=model, policy=policy, guard=guard,
+        normalization=normalization, patch_size=int(patch_size), seed_k=seed_k,
+        stitching=stitching, weight_support=float(weight_support), device=device,
+        batch_size=batch_size, num_threads=num_threads, progress=progress,
+        precision=precision, fast=fast)
+    if niters != "auto":
+        work, _ = run(work, noise=noise, niters=int(niters))
+    else:
+        # The whole policy again on its own output while the output still reads noisy: the
+        # second pass re-estimates the (residual) noise, so it picks its own weights and
+        # cap, and a clean output is left alone (README "External iterations").
         from ipfn_fast.noise import estimate_noise
 
-        sigma = (float(noise) if noise is not None
-                 else estimate_noise(work) * unit_sphere(work).scale)
-    # ... as a fraction of the radius of the sphere the network sees its patches in.
-    first_norm = normalization or network_normalization(work, num_threads=num_threads)
-    relative = sigma / first_norm.scale if sigma else 0.0
-    chosen = model
-    if policy and relative < AUTO_LOW_NOISE_BELOW:
-        chosen = LOW_NOISE_MODEL
-        network = resolve_model(chosen, fast=fast)
-    network = network.to(device)
-    net_dtype = resolve_precision(precision, device)
-    if isinstance(network, FastIterativePFN) and network.dtype != net_dtype:
-        if chosen is None or isinstance(chosen, (str, os.PathLike)):  # cached per precision
-            from ipfn_fast.weights import resolve_weights_path
-
-            network = _load_fused(_model_cache_key(resolve_weights_path(chosen)), net_dtype)
-            network = network.to(device)
-        else:
-            network = network.with_precision(net_dtype)
-
-    # Projection onto the normals (policy only) and the cap on every move (input units).
-    if policy:
-        project = relative < AUTO_GUARD_BELOW
-        max_move = auto_cap(relative) * sigma if project else None
-    else:
-        project = False
-        max_move = None if guard is None or guard == "auto" else float(guard) * sigma
-    for it in range(int(niters)):
-        if normalization is None and it > 0:
-            unit, norm = normalize(work, num_threads)
-        else:
-            norm = first_norm
-            unit = norm.apply(work).astype(np.float32)
-        filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
-                                 stitching=stitching, weight_support=float(weight_support),
-                                 device=device, batch_size=batch_size,
-                                 num_threads=num_threads, progress=progress, dtype=net_dtype)
-        if project and stitching:
-            filtered = project_on_normals(unit, filtered, num_threads=num_threads)
-        moved = norm.restore(filtered)
-        work = moved if max_move is None else cap_displacement(work, moved, max_move)
+        work, level = run(work, noise=noise, niters=1)
+        for _ in range(AUTO_MAX_PASSES - 1):
+            if not (policy and stitching and level < AUTO_REPEAT_INPUT_BELOW):
+                break
+            # The residual in input units, and relative to the scale the network sees.
+            residual = estimate_noise(work, num_threads=num_threads) * unit_sphere(work).scale
+            scale = (normalization or network_normalization(work, num_threads=num_threads)).scale
+            if not AUTO_REPEAT_ABOVE < residual / scale < AUTO_REPEAT_BELOW:
+                break
+            work, level = run(work, noise=residual, niters=1)
 
     result = pts64.copy()
     result[keep] = work

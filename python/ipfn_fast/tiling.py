@@ -665,7 +665,12 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         options["precision"] = ("bfloat16" if resolve_precision("auto", dev) == torch.bfloat16
                                 else "float32")
     patch_size = int(options.get("patch_size", 1000))
-    niters = int(options.get("niters", 1))
+    niters = options.get("niters", "auto")
+    if niters == "auto":  # halos wide enough for the most passes it may take
+        from ipfn_fast.pipeline import AUTO_MAX_PASSES
+
+        niters = AUTO_MAX_PASSES
+    niters = int(niters)
     key = _job_key(src, stream.count, int(tile_points), options)
     manifest_path = work / "manifest.json"
     if work.exists():
