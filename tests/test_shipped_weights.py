@@ -141,7 +141,7 @@ def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, mo
 def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface, monkeypatch):
     """niters="auto" (default): a second pass of the whole policy when the first pass's
     output still reads between AUTO_REPEAT_ABOVE and _BELOW, deciding from that residual (so it equals
-    denoise applied to denoise's output); a lightly noisy cloud gets one pass; a user model
+    denoise applied to denoise's output with that noise level); a lightly noisy cloud gets one pass; a user model
     or guard=None one pass."""
     from ipfn_fast import pipeline
     from ipfn_fast.geometry import unit_sphere
@@ -156,10 +156,11 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     out = ipfn_fast.denoise(noisy)
     assert len(passes) == 2 and passes[0] is None
     once = ipfn_fast.denoise(noisy, niters=1)
-    residual = estimate_noise(once)
+    residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES)
     assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
     assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
-    np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1))
+    # The second pass is denoise on the first pass's output, given that residual.
+    np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
     passes.clear()
     light = add_noise(clean, "gaussian", 0.003, seed=8)
     ipfn_fast.denoise(light)

@@ -81,6 +81,10 @@ AUTO_REPEAT_BELOW = 0.016
 #: learnt, or structure read as noise (cycloidal's inner faces read 3.4 % at 1 % noise, and a
 #: second pass on its output measured +31 % CD on the evaluation meshes).
 AUTO_REPEAT_INPUT_BELOW = 0.03
+#: Queries of the residual's noise estimate: a quarter of the default (50 against 147 ms at
+#: 50K points; on the 1 % benchmark torus the reading moved from 0.97 % to 0.96 %), so that
+#: the check costs under 1 % of a pass.
+RESIDUAL_QUERIES = 250
 #: At most this many passes with ``niters="auto"`` (a third was not measured).
 AUTO_MAX_PASSES = 2
 #: Neighbours of the PCA normals of the projection.
@@ -658,7 +662,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             if not (policy and stitching and level < AUTO_REPEAT_INPUT_BELOW):
                 break
             # The residual in input units, and relative to the scale the network sees.
-            residual = estimate_noise(work, num_threads=num_threads) * unit_sphere(work).scale
+            residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES,
+                                       num_threads=num_threads) * unit_sphere(work).scale)
             scale = (normalization or network_normalization(work, num_threads=num_threads)).scale
             if not AUTO_REPEAT_ABOVE < residual / scale < AUTO_REPEAT_BELOW:
                 break
