@@ -10,8 +10,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -25,26 +23,19 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     import ipfn_fast
-    from ipfn_fast.metrics import chamfer_distance
-    from ipfn_fast.noise import add_noise
-    from ipfn_fast.train.data import RNG_VAL, CloudBank, rng_for
+    from ipfn_fast.train.data import CloudBank
+    from ipfn_fast.train.trainer import validation_score
 
     model = ipfn_fast.load_model(args.weights) if Path(args.weights).exists() else args.weights
-    ratios = []
-    for s_index, item in enumerate(args.settings.split(",")):
-        sampling, noise = item.split(":")
-        bank = CloudBank([Path(v) for v in args.val], (10000,), cache_dir=args.cache,
-                         seed=args.seed + 1, samplings=(sampling,))
-        cds = []
-        for i, clean in enumerate(bank.all_clouds()):
-            seed = int(rng_for(args.seed, RNG_VAL, 1000 * s_index + i).integers(2**31))
-            noisy = add_noise(clean, "gaussian", float(noise), seed=seed)
-            filtered = ipfn_fast.denoise(noisy, model, guard=None)
-            cd = chamfer_distance(filtered, clean)
-            ratios.append(cd / chamfer_distance(noisy, clean))
-            cds.append(cd)
-        print(f"{sampling}@{noise}: mean CD {np.mean(cds):.4g}", flush=True)
-    print(f"validation score {np.mean(ratios):.4f}")
+    settings = [(item.split(":")[0], float(item.split(":")[1]))
+                for item in args.settings.split(",")]
+    banks = {sampling: CloudBank([Path(v) for v in args.val], (10000,), cache_dir=args.cache,
+                                 seed=args.seed + 1, samplings=(sampling,))
+             for sampling in {s for s, _ in settings}}
+    score, per_setting = validation_score(model, banks, settings, args.seed)
+    for name, cd in per_setting.items():
+        print(f"{name}: mean CD {cd:.4g}")
+    print(f"validation score {score:.4f}")
 
 
 if __name__ == "__main__":

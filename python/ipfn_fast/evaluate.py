@@ -57,6 +57,20 @@ def noisy_method() -> Method:
     return lambda points: np.array(points, dtype=np.float64, copy=True)
 
 
+def _point_set(points: np.ndarray, point_set_type, point_type):
+    """A CGAL ``Point_set_3`` of the ``(N, 3)`` points, in row order."""
+    cloud = point_set_type()
+    for p in np.asarray(points, dtype=np.float64).tolist():
+        cloud.insert(point_type(*p))
+    return cloud
+
+
+def _coordinates(cloud) -> np.ndarray:
+    """``(N, 3)`` float64 coordinates of a ``Point_set_3``; it keeps insertion order, so row
+    i is still point i."""
+    return np.array([[p.x(), p.y(), p.z()] for p in cloud.points()], dtype=np.float64)
+
+
 def jet_method(k: int) -> Method:
     """CGAL ``jet_smooth_point_set`` with ``k`` neighbours (degree-2 jet fitting).
 
@@ -73,12 +87,9 @@ def jet_method(k: int) -> Method:
         raise ValueError(f"jet k must be >= 3 neighbours; got {k}")
 
     def smooth(points: np.ndarray) -> np.ndarray:
-        cloud = Point_set_3()
-        for p in np.asarray(points, dtype=np.float64).tolist():
-            cloud.insert(Point_3(*p))
+        cloud = _point_set(points, Point_set_3, Point_3)
         jet_smooth_point_set(cloud, int(k))
-        # Point_set_3 keeps insertion order, so row i is still point i.
-        return np.array([[p.x(), p.y(), p.z()] for p in cloud.points()], dtype=np.float64)
+        return _coordinates(cloud)
 
     return smooth
 
@@ -104,15 +115,12 @@ def bilateral_method(k: int, iterations: int = 3, sharpness_angle: float = 30.0)
         raise ValueError(f"bilateral k must be >= 3 neighbours; got {k}")
 
     def smooth(points: np.ndarray) -> np.ndarray:
-        cloud = Point_set_3()
-        for p in np.asarray(points, dtype=np.float64).tolist():
-            cloud.insert(Point_3(*p))
+        cloud = _point_set(points, Point_set_3, Point_3)
         cloud.add_normal_map()
         jet_estimate_normals(cloud, int(k))
         for _ in range(int(iterations)):
             bilateral_smooth_point_set(cloud, int(k), 0.0, float(sharpness_angle))
-        # Point_set_3 keeps insertion order, so row i is still point i.
-        return np.array([[p.x(), p.y(), p.z()] for p in cloud.points()], dtype=np.float64)
+        return _coordinates(cloud)
 
     return smooth
 

@@ -664,10 +664,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             # The residual in input units, and relative to the scale the network sees.
             residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES,
                                        num_threads=num_threads) * unit_sphere(work).scale)
-            scale = (normalization or network_normalization(work, num_threads=num_threads)).scale
-            if not AUTO_REPEAT_ABOVE < residual / scale < AUTO_REPEAT_BELOW:
+            norm = normalization or network_normalization(work, num_threads=num_threads)
+            if not AUTO_REPEAT_ABOVE < residual / norm.scale < AUTO_REPEAT_BELOW:
                 break
-            work, level = run(work, noise=residual, niters=1)
+            # The pass sees the output at the scale just measured (computed once).
+            work, level = run(work, noise=residual, niters=1, normalization=norm)
 
     result = pts64.copy()
     result[keep] = work

@@ -28,6 +28,40 @@ from ipfn_fast.train.loss import adaptive_loss, noise_balance
 __all__ = ["Trainer", "bf16_supported", "resolve_precision"]
 
 
+def validation_score(model, val_banks: dict, settings, seed: int,
+                     device=None) -> tuple[float, dict[str, float]]:
+    """Validation score: mean over clouds and settings of CD(filtered) / CD(noisy), fixed
+    noise and seeds; and the mean absolute CD of each setting (``"sampling@noise"``).
+
+    Args:
+        model: what :func:`ipfn_fast.denoise` takes as ``model`` (a module, a shipped name or
+            a weights file); run raw (no guard, one pass).
+        val_banks: ``{sampling: CloudBank}`` of the validation clouds.
+        settings: ``(sampling, noise)`` pairs (``TrainConfig.val_settings``).
+        seed: the run's seed (the noise of each cloud follows from it).
+    """
+    from ipfn_fast.metrics import chamfer_distance
+    from ipfn_fast.noise import add_noise
+    from ipfn_fast.pipeline import denoise
+
+    ratios, per_setting = [], {}
+    for s_index, (sampling, noise) in enumerate(settings):
+        bank = val_banks.get(sampling)
+        if bank is None:
+            continue
+        cds = []
+        for i, clean in enumerate(bank.all_clouds()):
+            cloud_seed = int(rng_for(seed, RNG_VAL, 1000 * s_index + i).integers(2**31))
+            noisy = add_noise(clean, "gaussian", noise, seed=cloud_seed)
+            filtered = denoise(noisy, model=model, device=device, guard=None)
+            cd = chamfer_distance(filtered, clean)
+            ratios.append(cd / chamfer_distance(noisy, clean))
+            cds.append(cd)
+        per_setting[f"{sampling}@{noise:g}"] = float(np.mean(cds))
+    score = float(np.mean(ratios)) if ratios else math.nan
+    return score, per_setting
+
+
 class Trainer:
     """Adam + ReduceLROnPlateau on the validation score, exact resume.
 
@@ -96,29 +130,10 @@ class Trainer:
         return float(loss.detach()), per_module
 
     def validate(self) -> tuple[float, dict[str, float]]:
-        """Validation score: mean over clouds and settings of CD(filtered) / CD(noisy), fixed
-        noise and seeds; and the mean absolute CD of each setting (``"sampling@noise"``)."""
-        from ipfn_fast.metrics import chamfer_distance
-        from ipfn_fast.noise import add_noise
-        from ipfn_fast.pipeline import denoise
-
-        ratios, per_setting = [], {}
+        """:func:`validation_score` of the model on this run's settings and clouds."""
         self.model.eval()
-        for s_index, (sampling, noise) in enumerate(self.config.val_settings):
-            bank = self.val_banks.get(sampling)
-            if bank is None:
-                continue
-            cds = []
-            for i, clean in enumerate(bank.all_clouds()):
-                seed = int(rng_for(self.config.seed, RNG_VAL, 1000 * s_index + i).integers(2**31))
-                noisy = add_noise(clean, "gaussian", noise, seed=seed)
-                filtered = denoise(noisy, model=self.model, device=self.device)
-                cd = chamfer_distance(filtered, clean)
-                ratios.append(cd / chamfer_distance(noisy, clean))
-                cds.append(cd)
-            per_setting[f"{sampling}@{noise:g}"] = float(np.mean(cds))
-        score = float(np.mean(ratios)) if ratios else math.nan
-        return score, per_setting
+        return validation_score(self.model, self.val_banks, self.config.val_settings,
+                                self.config.seed, self.device)
 
     # -- checkpoints ---------------------------------------------------------------------
     def _meta(self, with_optimizer: bool) -> tuple[dict[str, torch.Tensor], dict]:
