@@ -241,6 +241,55 @@ def test_rust_edge_kernels_are_bit_identical_to_torch_ops(dtype, chunk_bytes, on
         assert torch.equal(got, want), (conv.in_channels, conv.out_channels)
 
 
+@pytest.mark.parametrize("preset", ["lite", "paper"])
+def test_one_kernel_bf16_edges_match_the_three_kernel_path(preset, one_torch_thread):
+    """``edge_conv_bf16`` (AMX tiles / AVX512-BF16 / portable, whichever this CPU has) against
+    ``edge_relu`` + ``torch.mm`` + ``edge_max`` on every bf16 layer of the preset: the same
+    rounding points, so only the dot products' float32 order differs (a bf16 step at most,
+    on a small share of values)."""
+    from ipfn_fast import _core
+
+    fast = make_model(preset, seed=5).fuse().with_precision(torch.bfloat16)
+    gen = torch.Generator().manual_seed(5)
+    module = fast.iteration_modules[0]
+    for conv in [*module.convs[1:], module.last_conv]:
+        x = torch.randn(2, 200, conv.in_channels, generator=gen).to(torch.bfloat16)
+        index = fast_graph(x.float(), conv.k)
+        with torch.inference_mode():
+            per_point = torch.addmm(conv.point_bias, x.reshape(-1, conv.in_channels),
+                                    conv.point_weight_t)
+            got, want = conv.edges_fused(per_point, index), conv.edges_rust(per_point, index)
+        where = (conv.out_channels, _core.fused_path(conv.out_channels, conv.k))
+        assert got.dtype == torch.bfloat16 and got.shape == want.shape, where
+        g, w = got.float(), want.float()
+        # One bf16 step (2^-8 relative) of the larger value, for sums landing on the other
+        # side of a rounding boundary; anything more is a wrong product.
+        step = torch.maximum(g.abs(), w.abs()) * 2.0 ** -7 + 1e-6
+        assert bool(((g - w).abs() <= step).all()), where
+        assert (g != w).float().mean().item() < 0.02, where
+
+
+def test_one_kernel_bf16_edges_reject_bad_arguments():
+    from ipfn_fast import _core
+
+    i16 = np.int16
+    pp, out = np.zeros((20, 48), i16), np.zeros((20, 16), i16)  # 2 patches of 10, F' = 16
+    packed, bias, index = np.zeros((8, 32), i16), np.zeros(16, i16), np.zeros((20, 4), np.int64)
+    _core.edge_conv_bf16(pp, index, packed, bias, 10, out)
+    with pytest.raises(ValueError, match="index must lie in"):
+        _core.edge_conv_bf16(pp, index + 10, packed, bias, 10, out)
+    with pytest.raises(ValueError, match="packed must have shape"):
+        _core.edge_conv_bf16(pp, index, np.zeros((16, 16), i16), bias, 10, out)
+    with pytest.raises(ValueError, match="whole number of patches"):
+        _core.edge_conv_bf16(pp, index, packed, bias, 7, out)
+    with pytest.raises(ValueError, match="out must have F = 16"):
+        _core.edge_conv_bf16(pp, index, packed, bias, 10, np.zeros((20, 8), i16))
+    with pytest.raises(TypeError):  # float32 arrays are not bf16 bit patterns
+        _core.edge_conv_bf16(pp.astype(np.float32), index, packed, bias, 10, out)
+    assert _core.fused_path(6, 3) == "portable"
+    assert _core.fused_path(128, 16) in ("amx", "avx512bf16", "portable")
+
+
 def test_rust_edge_kernels_reject_bad_arguments():
     from ipfn_fast import _core
 

@@ -114,6 +114,33 @@ def test_estimate_noise_reads_gaussian_std(n, scale):
     assert np.array_equal(noisy, before), "the input must not be modified"
 
 
+@pytest.mark.parametrize("noise", [0.0, 0.005, 0.02])
+def test_rust_quadric_fits_match_the_numpy_formulation(noise):
+    """``_core.quadric_variances`` (what estimate_noise runs) against the numpy oracle, on
+    a torus with a sharp-edged box beside it (curved, flat and edge neighbourhoods), both
+    radii of the estimator, balls below and above the 24-neighbour floor."""
+    from ipfn_fast import _core, ops
+    from ipfn_fast._reference import quadric_variances_naive
+
+    rng = np.random.default_rng(7)
+    box = rng.uniform(-0.3, 0.3, (3000, 3))
+    box[np.arange(3000), rng.integers(0, 3, 3000)] = rng.choice([-0.3, 0.3], 3000)
+    cloud = np.concatenate([_torus(6000), box + [1.6, 0, 0]])
+    cloud = add_noise(cloud, "gaussian", noise, seed=3) if noise else cloud
+    unit = (cloud / np.abs(cloud).max()).astype(np.float32)
+    queries = rng.choice(len(unit), 300, replace=False)
+    idx, d2 = ops.knn(unit, unit[queries], 256, num_threads=1)
+    for radius in (0.1, 0.05, 0.01):
+        want = quadric_variances_naive(unit[idx].astype(np.float64), d2, radius)
+        for threads in (1, 2):
+            got = _core.quadric_variances(unit, idx, d2, np.float32(radius * radius), 24, threads)
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-14)
+    with pytest.raises(ValueError, match="idx"):
+        _core.quadric_variances(unit, idx + len(unit), d2, 0.01, 24)
+    with pytest.raises(ValueError, match="same shape"):
+        _core.quadric_variances(unit, idx, d2[:, :10], 0.01, 24)
+
+
 def test_estimate_noise_of_a_clean_smooth_surface_is_small():
     assert estimate_noise(_torus(10000)) < 0.001
 

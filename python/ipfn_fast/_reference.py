@@ -123,3 +123,33 @@ def project_on_normals(before: np.ndarray, after: np.ndarray, k: int) -> np.ndar
     normal = vectors[:, :, 0]
     step = after64 - before
     return before + (step * normal).sum(axis=1, keepdims=True) * normal
+
+
+def quadric_variances_naive(nb: np.ndarray, d2: np.ndarray, radius: float,
+                            min_neighbours: int = 24) -> np.ndarray:
+    """``(Q,)`` residual variances of quadric fits to neighbourhoods ``nb (Q, k, 3)`` cut to
+    the ball of ``radius`` (squared distances ``d2 (Q, k)``, nearest first), never fewer than
+    ``min_neighbours``: the numpy formulation of ``_core.quadric_variances`` (float64)."""
+    # Neighbourhood = the ball of `radius`, but never fewer than min_neighbours points.
+    inside = d2 <= radius * radius
+    inside[:, :min_neighbours] = True
+    # Neighbours come nearest first: columns past the largest ball hold no member.
+    cols = int(max(min_neighbours, inside.sum(axis=1).max()))
+    nb, w = nb[:, :cols], inside[:, :cols].astype(np.float64)
+    count = w.sum(axis=1)
+    mean = (nb * w[..., None]).sum(axis=1) / count[:, None]
+    centred = (nb - mean[:, None]) * w[..., None]
+    cov = np.matmul(centred.transpose(0, 2, 1), centred) / count[:, None, None]
+    _, frame = np.linalg.eigh(cov)                            # column 0 = normal
+    local = np.matmul(nb - mean[:, None], frame)
+    h, u, v = local[..., 0], local[..., 1], local[..., 2]
+    # Height over the tangent plane as a quadric in (u, v): curvature is not noise.
+    design = np.empty(u.shape + (6,))
+    for j, column in enumerate((u * u, u * v, v * v, u, v, 1.0)):
+        design[..., j] = column
+    design *= w[..., None]
+    target = h * w
+    gram = np.matmul(design.transpose(0, 2, 1), design) + 1e-12 * np.eye(6)
+    coef = np.linalg.solve(gram, np.matmul(design.transpose(0, 2, 1), target[..., None]))
+    resid = target - np.matmul(design, coef)[..., 0]
+    return (resid ** 2).sum(axis=1) / np.maximum(count - 6.0, 1.0)

@@ -103,51 +103,21 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
                         num_queries: int, seed: int, num_threads: int) -> list[float]:
     """Uncalibrated estimates on unit-sphere points, one per radius (one kNN query for
     all); see :func:`estimate_noise`."""
-    from ipfn_fast import ops
+    from ipfn_fast import _core, ops
 
     n = unit.shape[0]
     rng = np.random.default_rng(seed)
     queries = np.sort(rng.choice(n, size=min(num_queries, n), replace=False))
     k = min(_MAX_NEIGHBOURS, n)
     idx, d2 = ops.knn(unit, unit[queries], k, num_threads=num_threads)
-    # Blocks of queries keep the scratch (about 12 KB a query) cache-sized and reused.
-    var = [np.concatenate([_quadric_variances(unit[idx[b:b + _BLOCK]].astype(np.float64),
-                                              d2[b:b + _BLOCK], r)
-                           for b in range(0, len(queries), _BLOCK)]) for r in radii]
+    # The quadric fits run in the Rust core, one query per task (float64, the algebra of
+    # ipfn_fast._reference.quadric_variances_naive; 0.5 ms against 40-70 ms in numpy for
+    # 1000 queries, which was most of denoise's pre/post time at 50K points).
+    var = [_core.quadric_variances(unit, idx, d2, np.float32(r * r), _MIN_NEIGHBOURS,
+                                   num_threads) for r in radii]
     # A low quantile skips neighbourhoods on sharp edges and thin parts, where even a
     # clean surface leaves a quadric residual; flat and smooth regions dominate it.
     return [float(np.sqrt(np.quantile(v, quantile))) for v in var]
-
-
-_BLOCK = 512
-
-
-def _quadric_variances(nb: np.ndarray, d2: np.ndarray, radius: float) -> np.ndarray:
-    """``(Q,)`` residual variances of quadric fits to neighbourhoods ``nb (Q, k, 3)`` cut to
-    the ball of ``radius`` (squared distances ``d2 (Q, k)``)."""
-    # Neighbourhood = the ball of `radius`, but never fewer than _MIN_NEIGHBOURS points.
-    inside = d2 <= radius * radius
-    inside[:, :_MIN_NEIGHBOURS] = True
-    # Neighbours come nearest first: columns past the largest ball hold no member.
-    cols = int(max(_MIN_NEIGHBOURS, inside.sum(axis=1).max()))
-    nb, w = nb[:, :cols], inside[:, :cols].astype(np.float64)
-    count = w.sum(axis=1)
-    mean = (nb * w[..., None]).sum(axis=1) / count[:, None]
-    centred = (nb - mean[:, None]) * w[..., None]
-    cov = np.matmul(centred.transpose(0, 2, 1), centred) / count[:, None, None]
-    _, frame = np.linalg.eigh(cov)                            # column 0 = normal
-    local = np.matmul(nb - mean[:, None], frame)
-    h, u, v = local[..., 0], local[..., 1], local[..., 2]
-    # Height over the tangent plane as a quadric in (u, v): curvature is not noise.
-    design = np.empty(u.shape + (6,))
-    for j, column in enumerate((u * u, u * v, v * v, u, v, 1.0)):
-        design[..., j] = column
-    design *= w[..., None]
-    target = h * w
-    gram = np.matmul(design.transpose(0, 2, 1), design) + 1e-12 * np.eye(6)
-    coef = np.linalg.solve(gram, np.matmul(design.transpose(0, 2, 1), target[..., None]))
-    resid = target - np.matmul(design, coef)[..., 0]
-    return (resid ** 2).sum(axis=1) / np.maximum(count - 6.0, 1.0)
 
 
 _MAX_NEIGHBOURS = 256

@@ -20,6 +20,12 @@ Every transformation here is exact algebra (up to float rounding) on an eval-mod
    bf16). As PyTorch ops they were four to six passes of 32-512-byte row copies and took
    3-4x the matmul's time in bf16 (lite, alternating both on one core: 1.85x faster in
    bf16, 1.55x in float32; README "End to end").
+6. In bf16 on a CPU with AMX the whole edge half is one Rust kernel
+   (``_core.edge_conv_bf16``): per point its ``k x F'`` edge block is built in L1 and
+   multiplied on AMX tiles, and the max is folded in registers, so neither the edge nor the
+   product tensor exists (2.1-3.1x the three-kernel path per layer at F' = 32-128, one
+   core, outputs identical on random layers: ``benches/bench_network.py --edge``). Only the
+   dot products' float32 accumulation order can differ from ``torch.mm``'s.
 
 The kNN graphs are those of :func:`ipfn_fast.nn.layers.knn_graph`, computed on the fast
 path's own features; on generic inputs they are the reference's graphs (a near-tie at the
@@ -36,7 +42,7 @@ from torch import Tensor, nn
 
 from ipfn_fast.nn.layers import DynamicEdgeConv, knn_graph
 
-__all__ = ["FastIterativePFN", "FusedEdgeConv", "fast_graph", "fold_batch_norm"]
+__all__ = ["FastIterativePFN", "FusedEdgeConv", "fast_graph", "fold_batch_norm", "fused_edge_kernel"]
 
 # Bytes of edge activations handled per chunk. Measured on a 2-core AVX-512 machine
 # (benches/bench_network.py): 2-8 MB chunks run the dominant 512x512 edge matmul at the
@@ -47,6 +53,20 @@ GraphFn = Callable[[Tensor, int], Tensor]
 
 # Precisions the Rust core's edge kernels handle (float64 and GPUs use PyTorch ops).
 _RUST_DTYPES = (torch.float32, torch.bfloat16)
+
+# Widest layer for which the one-kernel bf16 edge half runs on AVX512-BF16 without AMX:
+# there `vdpbf16ps` measured 1.9-2.2x the three-kernel path at F' = 32 but 0.3-0.7x at
+# F' = 128, where oneDNN's matmul is faster (one core of this AMX machine, AMX disabled).
+_AVX512BF16_MAX_WIDTH = 32
+
+
+def fused_edge_kernel(width: int, k: int) -> bool:
+    """Whether a bf16 layer of ``width`` outputs and ``k`` neighbours runs its edge half
+    as the one Rust kernel ``_core.edge_conv_bf16`` on this CPU (see the module docstring)."""
+    from ipfn_fast import _core
+
+    path = _core.fused_path(width, k)
+    return path == "amx" or (path == "avx512bf16" and width <= _AVX512BF16_MAX_WIDTH)
 
 
 def _as_numpy(t: Tensor):
@@ -153,7 +173,10 @@ class FusedEdgeConv(nn.Module):
         x = x.to(self.point_weight_t.dtype)  # the layer's precision (float32 or bf16)
         batch, num_points, _ = x.shape
         per_point = torch.addmm(self.point_bias, x.reshape(-1, self.in_channels), self.point_weight_t)
-        if x.device.type == "cpu" and x.dtype in _RUST_DTYPES:
+        if (x.device.type == "cpu" and x.dtype == torch.bfloat16
+                and fused_edge_kernel(self.out_channels, index.shape[-1])):
+            out = self.edges_fused(per_point, index)
+        elif x.device.type == "cpu" and x.dtype in _RUST_DTYPES:
             out = self.edges_rust(per_point, index)
         else:
             out = self.edges_torch(per_point, index)
@@ -198,6 +221,24 @@ class FusedEdgeConv(nn.Module):
             torch.mm(edge_buf[:count], self.edge_weight_t, out=product_buf[:count])
             _core.edge_max(product_np[:count], pp, bias, k, num_points, start, stop, out_np,
                            threads)
+        return out
+
+    def edges_fused(self, per_point: Tensor, index: Tensor) -> Tensor:
+        """The edge half in bf16 as one Rust kernel (AMX tiles or AVX512-BF16): the same
+        rounding points as :meth:`edges_rust`, no edge or product tensor. Shapes as there."""
+        from ipfn_fast import _core
+
+        batch, num_points, k = index.shape
+        rows, width = batch * num_points, self.out_channels
+        # The weight in pairs of input rows, packed[p, 2 o + t] = W[2 p + t, o]: the tiles'
+        # operand layout (a 32 KB copy at F' = 128, negligible next to the layer).
+        packed = self.edge_weight_t.view(width // 2, 2, width).transpose(1, 2).reshape(
+            width // 2, 2 * width)
+        out = torch.empty(rows, width, dtype=torch.bfloat16)
+        _core.edge_conv_bf16(_as_numpy(per_point.contiguous()),
+                             index.reshape(rows, k).to(torch.int64).contiguous().numpy(),
+                             _as_numpy(packed.contiguous()), _as_numpy(self.edge_bias),
+                             num_points, _as_numpy(out), torch.get_num_threads())
         return out
 
     def edges_torch(self, per_point: Tensor, index: Tensor) -> Tensor:

@@ -6,6 +6,7 @@
 //! Every kernel takes `num_threads` (-1 = all cores, 0 or 1 = serial) and gives the same
 //! result for every thread count.
 pub mod edge;
+pub mod edge_fused;
 pub mod error;
 pub mod feature_knn;
 pub mod fps;

@@ -2,12 +2,12 @@
 //! policy. A denoiser only needs to move a point off or onto the surface; its slides along
 //! the surface re-space the points (a scan's rows drift together) and raise the error on
 //! clean clouds, so only the normal component of each move is kept.
-use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use nalgebra::{Matrix3, Matrix6, SymmetricEigen, Vector3, Vector6};
 use rayon::prelude::*;
 
 use crate::kdtree::{KdTree, Scratch};
 use crate::pool::with_threads;
-use crate::validate::{check_count, check_points, invalid};
+use crate::validate::{check_count, check_indices, check_points, invalid};
 use crate::Result;
 
 /// Points per rayon task (each costs one kNN query and a 3x3 eigen-decomposition).
@@ -53,6 +53,99 @@ pub fn project_on_normals(
             );
         Ok(out)
     })
+}
+
+/// Residual variances of quadric height fits, the measurement of
+/// `ipfn_fast.noise.estimate_noise`: for each query `q` with neighbours `idx[q]` (`k` of
+/// them, nearest first, squared distances `d2[q]`), the neighbourhood is those within
+/// `radius2` (squared), but never fewer than the first `min_neighbours`; its PCA gives the
+/// normal (smallest axis) and a tangent frame `(u, v)`; the height `h` over the tangent plane
+/// is fitted by least squares to `[u^2, u v, v^2, u, v, 1]` (normal equations with a 1e-12
+/// ridge) and the result is `sum(residual^2) / max(count - 6, 1)`. Float64 throughout, each
+/// query on its own (deterministic for every thread count).
+///
+/// `points`: the cloud; `idx`, `d2`: `(Q, k)` row-major; returns `(Q,)`.
+pub fn quadric_variances(
+    points: &[[f32; 3]],
+    idx: &[i64],
+    d2: &[f32],
+    k: usize,
+    radius2: f32,
+    min_neighbours: usize,
+    num_threads: i64,
+) -> Result<Vec<f64>> {
+    if k == 0 || idx.len() != d2.len() || !idx.len().is_multiple_of(k) {
+        return invalid(format!(
+            "idx and d2 must be (Q, k) arrays of one shape with k > 0, got {} and {} values for k = {k}",
+            idx.len(),
+            d2.len()
+        ));
+    }
+    check_indices("idx", idx, points.len())?;
+    if !(radius2.is_finite() && radius2 >= 0.0) {
+        return invalid(format!("radius2 must be finite and >= 0, got {radius2}"));
+    }
+    with_threads(num_threads, || {
+        let mut out = vec![0f64; idx.len() / k];
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(64)
+            .for_each(|(q, o)| {
+                let (nb, dist) = (&idx[q * k..(q + 1) * k], &d2[q * k..(q + 1) * k]);
+                *o = quadric_variance(points, nb, dist, radius2, min_neighbours);
+            });
+        Ok(out)
+    })
+}
+
+fn quadric_variance(
+    points: &[[f32; 3]],
+    idx: &[i64],
+    d2: &[f32],
+    radius2: f32,
+    min_neighbours: usize,
+) -> f64 {
+    let members: Vec<Vector3<f64>> = idx
+        .iter()
+        .zip(d2)
+        .enumerate()
+        .filter(|&(j, (_, &d))| j < min_neighbours || d <= radius2)
+        .map(|(_, (&i, _))| vec3(&points[i as usize]))
+        .collect();
+    let count = members.len() as f64;
+    let mean = members.iter().sum::<Vector3<f64>>() / count;
+    let mut cov = Matrix3::zeros();
+    for p in &members {
+        let v = p - mean;
+        cov += v * v.transpose();
+    }
+    let eig = SymmetricEigen::new(cov / count);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+    let axis = |i: usize| eig.eigenvectors.column(order[i]).into_owned();
+    let (normal, tu, tv) = (axis(0), axis(1), axis(2));
+    let mut gram = Matrix6::identity() * 1e-12;
+    let mut rhs = Vector6::zeros();
+    let rows: Vec<(Vector6<f64>, f64)> = members
+        .iter()
+        .map(|p| {
+            let l = p - mean;
+            let (h, u, v) = (l.dot(&normal), l.dot(&tu), l.dot(&tv));
+            (Vector6::new(u * u, u * v, v * v, u, v, 1.0), h)
+        })
+        .collect();
+    for (d, h) in &rows {
+        gram += d * d.transpose();
+        rhs += d * *h;
+    }
+    // Symmetric positive definite with the ridge; LU as a fallback for a degenerate set.
+    let coef = gram
+        .cholesky()
+        .map(|c| c.solve(&rhs))
+        .or_else(|| gram.lu().solve(&rhs))
+        .unwrap_or_else(Vector6::zeros);
+    let resid: f64 = rows.iter().map(|(d, h)| (h - d.dot(&coef)).powi(2)).sum();
+    resid / (count - 6.0).max(1.0)
 }
 
 fn vec3(p: &[f32; 3]) -> Vector3<f64> {

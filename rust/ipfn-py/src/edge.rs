@@ -214,8 +214,63 @@ fn edge_max(
     }
 }
 
+/// edge_conv_bf16(per_point (R, 3F) int16, index (R, k) int64, packed (F / 2, 2 F) int16,
+/// bias (F,) int16, n, out (R, F) int16, num_threads=1) -> None
+///
+/// The whole edge half of a bf16 fused EdgeConv in one pass (bf16 as int16 bit patterns):
+/// ``out[r] = ReLU(node_r) + ReLU(max_j ReLU(c_r + n_m) @ W + bias)``, ``m = (r // n) n +
+/// index[r, j]``, with ``packed[p, 2 o + t] = W[2 p + t, o]`` (``W`` is ``(F, F)``, applied as
+/// ``edges @ W``). Native (AMX or AVX512-BF16) where ``fused_path(F, k) != "portable"``.
+#[pyfunction]
+#[pyo3(signature = (per_point, index, packed, bias, n, out, num_threads=1))]
+#[allow(clippy::too_many_arguments)]
+fn edge_conv_bf16(
+    py: Python<'_>,
+    per_point: PyReadonlyArray2<'_, i16>,
+    index: PyReadonlyArray2<'_, i64>,
+    packed: PyReadonlyArray2<'_, i16>,
+    bias: PyReadonlyArray1<'_, i16>,
+    n: usize,
+    mut out: PyReadwriteArray2<'_, i16>,
+    num_threads: i64,
+) -> PyResult<()> {
+    let width = width_of(per_point.shape())?;
+    check_width("out", out.shape()[1], width)?;
+    if packed.shape() != [width / 2, 2 * width] {
+        return Err(PyValueError::new_err(format!(
+            "packed must have shape (F / 2, 2 F) = ({}, {}), got {:?}",
+            width / 2,
+            2 * width,
+            packed.shape()
+        )));
+    }
+    let k = index.shape()[1];
+    let idx = flat("index", &index)?;
+    let pp = as_bf16(flat("per_point", &per_point)?);
+    let w = as_bf16(flat("packed", &packed)?);
+    let b = as_bf16(flat("bias", &bias)?);
+    let o = as_bf16_mut(rw_slice("out", &mut out)?);
+    py.detach(|| ipfn_core::edge_fused::edge_conv_bf16(pp, idx, w, b, n, k, o, num_threads))
+        .map_err(to_py)
+}
+
+/// fused_path(width, k) -> str: how ``edge_conv_bf16`` runs a layer of ``width`` columns and
+/// ``k`` neighbours on this CPU: ``"amx"`` (tiles), ``"avx512bf16"`` or ``"portable"`` (slow:
+/// callers use the unfused kernels there).
+#[pyfunction]
+fn fused_path(width: usize, k: usize) -> &'static str {
+    use ipfn_core::edge_fused::FusedPath;
+    match ipfn_core::edge_fused::fused_path(width, k) {
+        FusedPath::Amx => "amx",
+        FusedPath::Avx512Bf16 => "avx512bf16",
+        FusedPath::Portable => "portable",
+    }
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(edge_relu, m)?)?;
     m.add_function(wrap_pyfunction!(edge_max, m)?)?;
+    m.add_function(wrap_pyfunction!(edge_conv_bf16, m)?)?;
+    m.add_function(wrap_pyfunction!(fused_path, m)?)?;
     Ok(())
 }

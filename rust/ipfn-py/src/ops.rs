@@ -154,6 +154,38 @@ fn project_on_normals<'py>(
     matrix(py, out.into_iter().flatten().collect(), n, 3)
 }
 
+/// quadric_variances(points (N, 3) float32, idx (Q, k) int64, d2 (Q, k) float32, radius2,
+///     min_neighbours, num_threads=-1) -> (Q,) float64: residual variances of quadric
+/// height fits in each query's ball (`ipfn_fast.noise.estimate_noise`'s measurement)
+#[pyfunction]
+#[pyo3(signature = (points, idx, d2, radius2, min_neighbours, num_threads=-1))]
+fn quadric_variances<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'_, f32>,
+    idx: PyReadonlyArray2<'_, i64>,
+    d2: PyReadonlyArray2<'_, f32>,
+    radius2: f32,
+    min_neighbours: usize,
+    num_threads: i64,
+) -> PyResult<Bound<'py, numpy::PyArray1<f64>>> {
+    let p = points3("points", &points)?;
+    if idx.shape() != d2.shape() {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "idx {:?} and d2 {:?} must have the same shape",
+            idx.shape(),
+            d2.shape()
+        )));
+    }
+    let k = idx.shape()[1];
+    let (i, d) = (flat("idx", &idx)?, flat("d2", &d2)?);
+    let out = py
+        .detach(|| {
+            normals::quadric_variances(p, i, d, k, radius2, min_neighbours, num_threads)
+        })
+        .map_err(to_py)?;
+    Ok(out.into_pyarray(py))
+}
+
 /// patch_weights(sq_dists (R, P) float32, support, num_threads=-1) -> (R, P) float32
 #[pyfunction]
 #[pyo3(signature = (sq_dists, support, num_threads=-1))]
@@ -231,6 +263,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(patch_weights, m)?)?;
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
     m.add_function(wrap_pyfunction!(project_on_normals, m)?)?;
+    m.add_function(wrap_pyfunction!(quadric_variances, m)?)?;
     m.add_function(wrap_pyfunction!(batched_knn, m)?)?;
     Ok(())
 }
