@@ -3,6 +3,7 @@
     python benches/bench_network.py                       # full table (a few minutes)
     python benches/bench_network.py --quick               # short run: lite only, small sizes
     python benches/bench_network.py --threads 1 --sizes 10000
+    python benches/bench_network.py --edge                # bf16 edge half: one kernel vs three
 
 Prints, in one run: the machine's measured torch.matmul rate (2048^2 and the dominant
 (32000x512)@(512x512) edge layer), seconds per 1000-point patch for the reference
@@ -10,6 +11,12 @@ Prints, in one run: the machine's measured torch.matmul rate (2048^2 and the dom
 their achieved GFLOP/s (FLOPs counted analytically), the dominant layer alone, and
 end-to-end ``denoise`` seconds on sampled-mesh clouds with the share spent outside the
 network. Weights are random (speed does not depend on them). Timings are medians.
+
+``--edge`` prints only the bf16 edge half of one EdgeConv layer per width (lite's 32-128,
+the paper's 256-512; 8 patches of 1000 points, k = 16 and 32, one thread): the one Rust
+kernel ``FusedEdgeConv.edges_fused`` (AMX tiles where the CPU has them) against the
+three-kernel path ``edges_rust`` (``edge_relu`` + ``torch.mm`` + ``edge_max``), alternating
+round by round, with the share of outputs that differ between the two.
 """
 
 from __future__ import annotations
@@ -88,6 +95,38 @@ def end_to_end(preset: str, n: int, batch_size: int | None) -> tuple[float, floa
     return time.perf_counter() - start, inside[0]
 
 
+def edge_table(repeats: int) -> None:
+    """The ``--edge`` table (see the module docstring)."""
+    from ipfn_fast import _core
+    from ipfn_fast.nn.layers import DynamicEdgeConv
+
+    torch.set_num_threads(1)
+    print("| F' | k | path | three kernels (ms) | one kernel (ms) | speed-up | GFLOP/s | outputs differing |")
+    print("|---|---|---|---|---|---|---|---|")
+    gen = torch.Generator().manual_seed(0)
+    for width, k in [(32, 16), (64, 16), (128, 16), (128, 32), (256, 32), (512, 32)]:
+        conv = DynamicEdgeConv(width, width, k)
+        for bn in (conv.edge1_norm, conv.edge2_norm, conv.node.norm):
+            bn.running_var.uniform_(0.5, 2.0, generator=gen)
+        layer = FusedEdgeConv(conv.eval()).to(torch.bfloat16)
+        x = torch.randn(8, 1000, width, generator=gen).to(torch.bfloat16)
+        index = torch.randint(0, 1000, (8, 1000, k), generator=gen)
+        per_point = torch.addmm(layer.point_bias, x.reshape(-1, width), layer.point_weight_t)
+        three = lambda: layer.edges_rust(per_point, index)  # noqa: E731
+        one = lambda: layer.edges_fused(per_point, index)  # noqa: E731
+        differ = (three() != one()).float().mean().item()
+        runs: tuple[list[float], list[float]] = ([], [])
+        for _ in range(repeats):
+            for fn, times in zip((three, one), runs, strict=True):
+                start = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - start)
+        t3, t1 = (float(np.median(r)) for r in runs)
+        flops = 2.0 * 8000 * k * width * width
+        print(f"| {width} | {k} | {_core.fused_path(width, k)} | {t3 * 1e3:.1f} | {t1 * 1e3:.1f} | "
+              f"{t3 / t1:.2f}x | {flops / t1 / 1e9:.0f} | {differ:.2%} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", default="paper,lite")
@@ -100,7 +139,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     parser.add_argument("--skip-reference", action="store_true")
     parser.add_argument("--quick", action="store_true", help="lite only, 10K, 1 repeat")
+    parser.add_argument("--edge", action="store_true",
+                        help="only the bf16 edge half: one Rust kernel against three")
     args = parser.parse_args()
+    if args.edge:
+        with torch.inference_mode():
+            edge_table(max(args.repeats, 7))
+        return
     if args.quick:
         args.presets, args.sizes, args.repeats, args.batch = "lite", "10000", 1, 2
         args.e2e_presets = "lite"

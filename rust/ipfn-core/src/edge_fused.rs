@@ -34,7 +34,8 @@ use crate::Result;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FusedPath {
     /// AMX tiles (`tdpbf16ps`, 16 x 16 x 32 multiply-adds per instruction): `k` a multiple
-    /// of 16 (one tile of 16 edge rows), `F` a multiple of 32, Linux on a CPU with AMX-BF16.
+    /// of 16 (one tile of 16 edge rows), `F` a multiple of 16 (the inputs are zero-padded to
+    /// a multiple of 32: the paper's 48 and 144), Linux on a CPU with AMX-BF16.
     Amx,
     /// AVX512-BF16 `vdpbf16ps` (16 x 2 multiply-adds per instruction): `F` a multiple of 16.
     Avx512Bf16,
@@ -47,7 +48,7 @@ pub fn fused_path(width: usize, k: usize) -> FusedPath {
     #[cfg(target_arch = "x86_64")]
     {
         if width > 0
-            && width.is_multiple_of(32)
+            && width.is_multiple_of(16)
             && k > 0
             && k.is_multiple_of(16)
             && x86::amx_ready()
@@ -175,12 +176,29 @@ pub fn edge_conv_bf16_on(
     }
     let simd = path != FusedPath::Portable;
     let block = 32; // rows per task
+                    // AMX reads the inputs 32 at a time: rows of edges and of packed pairs are padded with
+                    // zeros to `depth` inputs (zeros add nothing to the products).
+    let depth = if path == FusedPath::Amx {
+        width.next_multiple_of(32)
+    } else {
+        width
+    };
+    let padded: Vec<Bf16>;
+    let packed = if depth == width {
+        packed
+    } else {
+        let mut p = packed.to_vec();
+        p.resize(depth * width, Bf16(0));
+        padded = p;
+        &padded
+    };
     let layer = Layer {
         pp: per_point,
         index,
         packed,
         bias,
         width,
+        depth,
         n,
         k,
     };
@@ -188,12 +206,12 @@ pub fn edge_conv_bf16_on(
         out.par_chunks_mut(block * width)
             .enumerate()
             .for_each(|(task, out_rows)| {
-                let mut edges = vec![Bf16(0); k * width];
+                let mut edges = vec![Bf16(0); k * depth];
                 let r0 = task * block;
                 #[cfg(target_arch = "x86_64")]
                 if path == FusedPath::Amx {
                     // SAFETY: `fused_path` saw AMX-BF16 with the OS's permission, AVX-512,
-                    // k % 16 == 0 and width % 32 == 0.
+                    // k % 16 == 0 and width % 16 == 0; `depth` is a multiple of 32.
                     unsafe { x86::rows_amx(&layer, r0, &mut edges, out_rows) };
                     return;
                 }
@@ -220,6 +238,8 @@ struct Layer<'a> {
     packed: &'a [Bf16],
     bias: &'a [Bf16],
     width: usize,
+    /// Inputs per edge row as stored (`width`, or padded with zeros to a multiple of 32).
+    depth: usize,
     n: usize,
     k: usize,
 }
@@ -234,17 +254,18 @@ fn relu(x: f32) -> f32 {
 }
 
 impl Layer<'_> {
-    /// `edges[j] = ReLU(c_r + n_{m(r, j)})` rounded to bf16: `(k, F)`.
+    /// `edges[j] = ReLU(c_r + n_{m(r, j)})` rounded to bf16: `(k, depth)`, the padding
+    /// columns left as they are (zero).
     #[inline(always)]
     fn gather(&self, r: usize, edges: &mut [Bf16], simd: bool) {
-        let (w, k) = (self.width, self.k);
+        let (w, k, d) = (self.width, self.k, self.depth);
         let stride = 3 * w;
         let base = (r / self.n) * self.n;
         let center = &self.pp[r * stride..r * stride + w];
         for j in 0..k {
             let m = base + self.index[r * k + j] as usize;
             let nb = &self.pp[m * stride + w..m * stride + 2 * w];
-            let e = &mut edges[j * w..(j + 1) * w];
+            let e = &mut edges[j * d..j * d + w];
             if simd {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: as in `edge_conv_bf16`.
@@ -382,12 +403,12 @@ mod x86 {
         edges: &mut [Bf16],
         out: &mut [Bf16],
     ) {
-        let (w, k) = (layer.width, layer.k);
+        let (w, k, d) = (layer.width, layer.k, layer.depth);
         let config = TileConfig::full();
         asm!("ldtilecfg [{0}]", in(reg) config.0.as_ptr(), options(nostack, readonly));
         let mut product = [[0f32; 16]; 64]; // 4 C tiles of 16 x 16, stored
         let mut best = vec![0f32; w];
-        let edge_stride = 2 * w; // bytes per edge row
+        let edge_stride = 2 * d; // bytes per edge row
         let pair_stride = 4 * w; // bytes per packed pair row
         let packed = layer.packed.as_ptr();
         for (dr, o) in out.chunks_mut(w).enumerate() {
@@ -395,14 +416,14 @@ mod x86 {
             layer.gather(r, edges, true);
             best.fill(f32::NEG_INFINITY);
             for g in 0..k / 16 {
-                let a_base = edges.as_ptr().add(g * 16 * w);
+                let a_base = edges.as_ptr().add(g * 16 * d);
                 for cb in (0..w / 16).step_by(4) {
                     let count = (w / 16 - cb).min(4);
                     tile_op!(zero 0);
                     tile_op!(zero 1);
                     tile_op!(zero 2);
                     tile_op!(zero 3);
-                    for kc in 0..w / 32 {
+                    for kc in 0..d / 32 {
                         tile_op!(load 4, a_base.add(kc * 32), edge_stride);
                         let b = packed.add((kc * 16 * w + cb * 16) * 2);
                         tile_op!(load 5, b, pair_stride);
@@ -666,6 +687,9 @@ mod tests {
             (48, 5),
             (6, 3),
             (64, 32),
+            // AMX with zero-padded inputs (the paper's widths).
+            (48, 16),
+            (144, 32),
         ] {
             case(width, 40, k, 2);
         }

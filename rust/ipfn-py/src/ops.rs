@@ -179,9 +179,7 @@ fn quadric_variances<'py>(
     let k = idx.shape()[1];
     let (i, d) = (flat("idx", &idx)?, flat("d2", &d2)?);
     let out = py
-        .detach(|| {
-            normals::quadric_variances(p, i, d, k, radius2, min_neighbours, num_threads)
-        })
+        .detach(|| normals::quadric_variances(p, i, d, k, radius2, min_neighbours, num_threads))
         .map_err(to_py)?;
     Ok(out.into_pyarray(py))
 }
