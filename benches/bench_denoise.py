@@ -14,8 +14,9 @@ Columns: seconds and points/s of the whole call; ``pre/post`` = the share of the
 outside :func:`ipfn_fast.pipeline.filter_patches` (normalisation, FPS seeds, kNN patches,
 weights, argmax stitching); ``floor`` = the network's FLOPs (graphs' distance products
 included, counted analytically) over the matmul rate measured here on all cores in that
-precision (the graphs' distance products at the float32 rate: they stay float32); ``of
-floor`` = floor / time in the network.
+precision (the faster of lite's and the paper's edge-layer shapes; the graphs' distance
+products at the float32 rate: they stay float32); ``of floor`` = floor / time in the
+network.
 """
 
 from __future__ import annotations
@@ -54,14 +55,22 @@ def network_flops(config, num_points: int) -> tuple[float, float]:
     return graphs, layers
 
 
-def matmul_rate(dtype: torch.dtype, threads: int) -> float:
-    """GFLOP/s of a (16000 x 128) @ (128 x 128) product (lite's last edge layer; 8 patches'
-    worth) on ``threads`` threads running side by side, one torch thread each, as denoise."""
+#: Matmul shapes ``(rows, inner, cols)`` whose rate is measured: lite's last edge layer
+#: (8 patches' worth) and the paper's dominant edge layer (2 patches' worth). The floor uses
+#: the faster of the two in each precision: the machine's rate, not one shape's.
+FLOOR_SHAPES = ((16000, 128, 128), (32000, 512, 512))
+
+
+def matmul_rate(dtype: torch.dtype, threads: int, shape: tuple[int, int, int]) -> float:
+    """GFLOP/s of a ``(rows x inner) @ (inner x cols)`` product on ``threads`` threads running
+    side by side, one torch thread each, as denoise runs its batches."""
     import concurrent.futures as cf
 
-    a = torch.randn(16000, 128).to(dtype)
-    b = torch.randn(128, 128).to(dtype)
-    flops = 2 * 16000 * 128 * 128
+    rows, inner, cols = shape
+    a = torch.randn(rows, inner).to(dtype)
+    b = torch.randn(inner, cols).to(dtype)
+    flops = 2 * rows * inner * cols
+    reps = max(1, int(4e9 // flops))
 
     def run(reps: int) -> None:
         torch.set_num_threads(1)
@@ -69,13 +78,13 @@ def matmul_rate(dtype: torch.dtype, threads: int) -> float:
             torch.mm(a, b)
 
     with cf.ThreadPoolExecutor(threads) as pool:
-        list(pool.map(run, [3] * threads))  # warm-up
+        list(pool.map(run, [1] * threads))  # warm-up
         best = []
         for _ in range(5):
             start = time.perf_counter()
-            list(pool.map(run, [20] * threads))
+            list(pool.map(run, [reps] * threads))
             best.append(time.perf_counter() - start)
-    return threads * 20 * flops / min(best) / 1e9  # the best of 5: the machine's rate
+    return threads * reps * flops / min(best) / 1e9  # the best of 5: the machine's rate
 
 
 def stitch_vs_numpy(n: int, repeats: int = 101) -> tuple[float, float]:
@@ -135,11 +144,16 @@ def main() -> int:
             inside[0] += time.perf_counter() - start
 
     pipeline.filter_patches = timed_filter
-    rates = {p: matmul_rate(d, threads) for p, d in
-             (("float32", torch.float32), ("bfloat16", torch.bfloat16))}
-    print(f"torch {torch.__version__}, {threads} cores; matmul (16000x128)@(128x128), "
-          f"{threads} side by side: float32 {rates['float32']:.0f} GFLOP/s, "
-          f"bfloat16 {rates['bfloat16']:.0f} GFLOP/s", flush=True)
+    shape_rates = {(p, shape): matmul_rate(d, threads, shape)
+                   for p, d in (("float32", torch.float32), ("bfloat16", torch.bfloat16))
+                   for shape in FLOOR_SHAPES}
+    rates = {p: max(r for (q, _), r in shape_rates.items() if q == p)
+             for p in ("float32", "bfloat16")}
+    print(f"torch {torch.__version__}, {threads} cores, matmul GFLOP/s with {threads} side by "
+          "side: " + "; ".join(f"{p} {'x'.join(map(str, (m, k)))}@{k}x{n} {r:.0f}"
+                              for (p, (m, k, n)), r in shape_rates.items())
+          + f"; floor rates float32 {rates['float32']:.0f}, bfloat16 {rates['bfloat16']:.0f}",
+          flush=True)
     rows = []
     for preset in args.presets.split(","):
         if preset == "lite":

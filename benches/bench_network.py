@@ -112,14 +112,13 @@ def edge_table(repeats: int) -> None:
         x = torch.randn(8, 1000, width, generator=gen).to(torch.bfloat16)
         index = torch.randint(0, 1000, (8, 1000, k), generator=gen)
         per_point = torch.addmm(layer.point_bias, x.reshape(-1, width), layer.point_weight_t)
-        three = lambda: layer.edges_rust(per_point, index)  # noqa: E731
-        one = lambda: layer.edges_fused(per_point, index)  # noqa: E731
-        differ = (three() != one()).float().mean().item()
+        paths = (layer.edges_rust, layer.edges_fused)  # three kernels, one kernel
+        differ = (paths[0](per_point, index) != paths[1](per_point, index)).float().mean().item()
         runs: tuple[list[float], list[float]] = ([], [])
         for _ in range(repeats):
-            for fn, times in zip((three, one), runs, strict=True):
+            for fn, times in zip(paths, runs, strict=True):
                 start = time.perf_counter()
-                fn()
+                fn(per_point, index)
                 times.append(time.perf_counter() - start)
         t3, t1 = (float(np.median(r)) for r in runs)
         flops = 2.0 * 8000 * k * width * width

@@ -62,6 +62,12 @@ def test_dpfn_has_one_module_six_edgeconvs_and_the_paper_size():
     assert abs(dpfn.num_parameters() - paper) / paper < 0.01
 
 
+def test_medium_lies_between_lite_and_paper():
+    sizes = [IterativePFN(PRESETS[p]).num_parameters() for p in ("lite", "medium", "paper")]
+    assert sizes[0] < sizes[1] < sizes[2]
+    assert PRESETS["medium"].k == PRESETS["paper"].k == 32
+
+
 def test_lite_is_much_smaller():
     lite = IterativePFN(PRESETS["lite"])
     assert lite.config.num_modules == 4
@@ -176,7 +182,7 @@ def one_torch_thread():
 
 
 @pytest.mark.parametrize("chunked", [True, False])
-@pytest.mark.parametrize("preset", ["lite", "paper", "dpfn"])
+@pytest.mark.parametrize("preset", ["lite", "medium", "paper", "dpfn"])
 def test_fast_path_equals_reference_in_float64(preset, chunked, request):
     """Exact algebra: in float64 the fused network is the formula, to rounding (1e-10)."""
     if chunked:

@@ -88,6 +88,12 @@ PRESETS: dict[str, ModelConfig] = {
         num_modules=1, encoder_widths=(32, 64, 128, 256, 512), embed_dim=592,
         decoder_widths=(256, 128), preset="dpfn", patch_radius=PATCH_RADIUS,
     ),
+    # Between lite and paper (the preset ablation of the model card): the paper's k = 32,
+    # layers about twice lite's and 1/2-2/3 of the paper's.
+    "medium": ModelConfig(
+        num_modules=4, k=32, encoder_widths=(16, 48, 96), embed_dim=256,
+        decoder_widths=(128, 64), preset="medium", patch_radius=PATCH_RADIUS,
+    ),
     # Fast CPU preset: same structure, k = 16 and narrower layers (about 30x fewer FLOPs).
     "lite": ModelConfig(
         num_modules=4, k=16, encoder_widths=(16, 32, 64), embed_dim=128,
@@ -97,7 +103,8 @@ PRESETS: dict[str, ModelConfig] = {
 
 
 def config_from_preset(name: str, **overrides) -> ModelConfig:
-    """The named preset (``"paper"``, ``"lite"``, ``"dpfn"``) with optional field overrides."""
+    """The named preset (``"paper"``, ``"medium"``, ``"lite"``, ``"dpfn"``) with optional
+    field overrides."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     base = PRESETS[name].to_dict()

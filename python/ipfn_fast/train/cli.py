@@ -19,7 +19,7 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--exclude", default="", help="comma-separated file names to leave out")
     parser.add_argument("--out", required=True,
                         help="run folder (checkpoint.safetensors, log.csv); resumes if present")
-    parser.add_argument("--preset", default="lite", help="model preset: lite, paper, dpfn")
+    parser.add_argument("--preset", default="lite", help="model preset: lite, medium, paper, dpfn")
     parser.add_argument("--num-modules", type=int, default=None, help="override the number of ItMs")
     parser.add_argument("--k", type=int, default=None, help="override the graphs' k")
     parser.add_argument("--patch-radius", default=None,
