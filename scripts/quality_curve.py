@@ -1,0 +1,55 @@
+"""Quality per CPU-hour of a training run: its validation rows against training time.
+
+    python scripts/quality_curve.py runs/v3/log.csv
+    git show 08717da:runs/default/log.csv | python scripts/quality_curve.py -   # v0.1's run
+
+Reads a run's ``log.csv`` (``ipfn_fast.train``) and prints a markdown table with one row
+per validation: step, hours of training-step time (``train_seconds``: the wall time of the
+optimiser steps on the cores the run had, validation excluded), and the validation value:
+``val_score`` (mean CD(filtered) / CD(noisy) over the run's settings; lower is better) or,
+in logs of version 0.1, ``val_cd`` (x 1e5). The last line says whether the curve has
+flattened: no gain over the last fifth of the steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("log", help="a run's log.csv, or - for standard input")
+    args = parser.parse_args()
+    source = sys.stdin if args.log == "-" else open(args.log, newline="")  # noqa: SIM115
+    with source:
+        rows = list(csv.DictReader(source))
+    if not rows:
+        raise SystemExit(f"{args.log}: no rows")
+    column = "val_score" if "val_score" in rows[0] else "val_cd"
+    if column not in rows[0]:
+        raise SystemExit(f"{args.log}: no val_score or val_cd column")
+    scale = 1e5 if column == "val_cd" else 1.0
+    points = [(int(r["step"]), float(r["train_seconds"]) / 3600, float(r[column]) * scale)
+              for r in rows if r.get(column)]
+    if not points:
+        raise SystemExit(f"{args.log}: no validation rows")
+    label = "validation CD x 1e5" if column == "val_cd" else "validation score"
+    print(f"| step | hours | {label} |\n|---|---|---|")
+    for step, hours, value in points:
+        print(f"| {step} | {hours:.2f} | {value:.3f} |")
+    last_step = points[-1][0]
+    cut = last_step - last_step / 5
+    before = min((v for s, _, v in points if s <= cut), default=None)
+    after = min(v for s, _, v in points if s > cut)
+    if before is None:
+        print("\ntoo few validations to judge the last fifth")
+    else:
+        verdict = "flattened" if after >= before else "still improving"
+        print(f"\nbest before step {cut:.0f}: {before:.3f}; best after: {after:.3f}: {verdict}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
