@@ -189,6 +189,27 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
         ipfn_fast.denoise(noisy, niters="twice")
 
 
+@pytest.mark.parametrize("sampling", ["poisson", "scanlines"])
+def test_default_does_no_harm_on_a_procedural_surface(surface, sampling):
+    """The do-no-harm grid in small: the bumpy torus (not a training mesh), 5000 points,
+    Poisson-disk and scan-line sampled. At noise 0 the default moves points by less than
+    0.1 % of the unit-sphere radius on average; from 0.25 % to 2 % noise it lowers the CD.
+    (At 0.1 % it is not yet met: this surface comes out at 1.002-1.003x its input's CD.)"""
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.sampling import sample_scanlines
+
+    vertices, faces, poisson = surface
+    clean = poisson if sampling == "poisson" else sample_scanlines(
+        vertices, faces, 5000, np.random.default_rng(3))
+    radius = unit_sphere(clean).scale
+    out = ipfn_fast.denoise(clean)
+    assert np.linalg.norm(out - clean, axis=1).mean() < 0.001 * radius
+    for level in (0.0025, 0.005, 0.01, 0.02):
+        noisy = add_noise(clean, "gaussian", level, seed=5)
+        ratio = chamfer_distance(ipfn_fast.denoise(noisy), clean) / chamfer_distance(noisy, clean)
+        assert ratio < 1.0, (level, ratio)
+
+
 def test_auto_cap_grows_with_the_noise_level():
     from ipfn_fast.pipeline import auto_cap
 
