@@ -13,7 +13,7 @@ end-to-end ``denoise`` seconds on sampled-mesh clouds with the share spent outsi
 network. Weights are random (speed does not depend on them). Timings are medians.
 
 ``--edge`` prints only the bf16 edge half of one EdgeConv layer per width (lite's 32-128,
-the paper's 256-512; 8 patches of 1000 points, k = 16 and 32, one thread): the one Rust
+the paper's 48, 144 and 512; 8 patches of 1000 points, k = 16 and 32, one thread): the one Rust
 kernel ``FusedEdgeConv.edges_fused`` (AMX tiles where the CPU has them) against the
 three-kernel path ``edges_rust`` (``edge_relu`` + ``torch.mm`` + ``edge_max``), alternating
 round by round, with the share of outputs that differ between the two.
@@ -104,7 +104,7 @@ def edge_table(repeats: int) -> None:
     print("| F' | k | path | three kernels (ms) | one kernel (ms) | speed-up | GFLOP/s | outputs differing |")
     print("|---|---|---|---|---|---|---|---|")
     gen = torch.Generator().manual_seed(0)
-    for width, k in [(32, 16), (64, 16), (128, 16), (128, 32), (256, 32), (512, 32)]:
+    for width, k in [(32, 16), (64, 16), (128, 16), (48, 32), (144, 32), (512, 32)]:
         conv = DynamicEdgeConv(width, width, k)
         for bn in (conv.edge1_norm, conv.edge2_norm, conv.node.norm):
             bn.running_var.uniform_(0.5, 2.0, generator=gen)
