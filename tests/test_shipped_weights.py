@@ -74,6 +74,31 @@ def test_bfloat16_matches_float32_quality(surface):
     assert torch.get_default_dtype() == torch.float32
 
 
+def test_bfloat16_matches_float32_on_a_real_scan():
+    """Parity on a real cloud: car6.pcd (PCL's depth-camera frame of a car, 10K points,
+    bundled in tests/data). No ground truth, so the two precisions are compared with each
+    other and with what the filter did: the bf16 output lies within a small fraction of the
+    float32 moves, and both leave the same residual noise (float32 0.298 %, bf16 0.301 % of
+    the radius, from 1.86 % in the input)."""
+    from pathlib import Path
+
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.io import read_points
+    from ipfn_fast.noise import estimate_noise
+
+    xyz = read_points(Path(__file__).parent / "data" / "car6.pcd").xyz
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    f32 = ipfn_fast.denoise(xyz, precision="float32")
+    b16 = ipfn_fast.denoise(xyz, precision="bfloat16")
+    moved = np.linalg.norm(f32 - xyz, axis=1)
+    apart = np.linalg.norm(b16 - f32, axis=1)
+    assert np.median(apart) < 0.3 * np.median(moved)  # measured 0.16
+    assert chamfer_distance(b16, f32) < 0.1 * chamfer_distance(xyz, f32)  # measured 0.03
+    noise_in, noise32, noise16 = (estimate_noise(c) for c in (xyz, f32, b16))
+    assert noise32 < 0.5 * noise_in and abs(noise16 - noise32) < 0.05 * noise32
+    assert unit_sphere(b16).scale == pytest.approx(unit_sphere(f32).scale, rel=1e-3)
+
+
 def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     """guard=c: no point moves farther than c x the estimated noise; on a very clean input
     (0.1 %) that keeps the shipped weights from roughening it. The default policy ("auto":
