@@ -598,13 +598,7 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
+    use crate::edge::tests::lcg;
 
     /// float64 reference of the layer from the same bf16 inputs (rounding only where the
     /// kernel rounds, so differences are the dot products' float32 accumulation).
