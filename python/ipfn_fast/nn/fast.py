@@ -230,16 +230,27 @@ class FusedEdgeConv(nn.Module):
 
         batch, num_points, k = index.shape
         rows, width = batch * num_points, self.out_channels
-        # The weight in pairs of input rows, packed[p, 2 o + t] = W[2 p + t, o]: the tiles'
-        # operand layout (a 32 KB copy at F' = 128, negligible next to the layer).
-        packed = self.edge_weight_t.view(width // 2, 2, width).transpose(1, 2).reshape(
-            width // 2, 2 * width)
         out = torch.empty(rows, width, dtype=torch.bfloat16)
         _core.edge_conv_bf16(_as_numpy(per_point.contiguous()),
                              index.reshape(rows, k).to(torch.int64).contiguous().numpy(),
-                             _as_numpy(packed.contiguous()), _as_numpy(self.edge_bias),
+                             _as_numpy(self._packed_edge_weight()), _as_numpy(self.edge_bias),
                              num_points, _as_numpy(out), torch.get_num_threads())
         return out
+
+    def _packed_edge_weight(self) -> Tensor:
+        """The edge weight in pairs of input rows, ``packed[p, 2 o + t] = W[2 p + t, o]``
+        (``(F'/2, 2 F')``, the tiles' operand layout), packed once per weight: cached with the
+        weight's identity, dtype and version, so a copy in another precision (or an
+        in-place change of the weight) packs afresh."""
+        w = self.edge_weight_t
+        key = (w.data_ptr(), w.dtype, w._version)
+        cached = getattr(self, "_packed_cache", None)
+        if cached is None or cached[0] != key:
+            width = self.out_channels
+            packed = w.view(width // 2, 2, width).transpose(1, 2).reshape(width // 2, 2 * width)
+            cached = (key, packed.contiguous())
+            self._packed_cache = cached
+        return cached[1]
 
     def edges_torch(self, per_point: Tensor, index: Tensor) -> Tensor:
         """The edge half in PyTorch ops (GPUs, float64, and the reference of
