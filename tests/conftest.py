@@ -37,3 +37,18 @@ def fake(monkeypatch) -> FakeDenoise:
     stand_in = FakeDenoise()
     monkeypatch.setattr(cli, "denoise", stand_in)
     return stand_in
+
+
+@pytest.fixture(scope="session")
+def stacked_sheets() -> np.ndarray:
+    """12 % of the points on one plane, the rest on 8 parallel sheets 0.02 apart (in a
+    cloud of radius ~0.8), closer than the point spacing (~0.03): structure that the
+    sampling does not resolve, like a gear assembly's inner faces, next to clean surface."""
+    n = 10000
+    rng = np.random.default_rng(0)
+    a = int(0.12 * n)
+    plane = np.c_[rng.uniform(-1, 0, a), rng.uniform(-0.5, 0.5, a), np.zeros(a)]
+    b = n - a
+    sheets = np.c_[rng.uniform(0, 1, b), rng.uniform(-0.5, 0.5, b), 0.02 * rng.integers(0, 8, b)]
+    return np.vstack([plane, sheets])
+

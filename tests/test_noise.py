@@ -169,3 +169,21 @@ def test_estimate_noise_bad_arguments():
         estimate_noise(pts, quantile=1.5)
     with pytest.raises(ValueError, match="num_queries"):
         estimate_noise(pts, num_queries=0)
+
+
+def test_mixed_clouds_read_the_noise_of_their_clean_part(stacked_sheets):
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import _calibrated, _raw_noise_estimate
+
+    clean = stacked_sheets
+    unit = unit_sphere(clean).apply(clean).astype(np.float32)
+    full, half, _, spread = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
+    # The balls of the 24-256-point fits read the sheets as noise of ~2-3 % ...
+    assert _calibrated(full) > 0.02 and _calibrated(half) > 0.01 and spread < 0.3
+    # ... the estimate is the clean plane's (without the small fits: version 0.3's).
+    assert estimate_noise(clean) < 1e-4
+    assert estimate_noise(clean, small_fits=False) > 0.02
+    radius = _radius(clean)
+    for level in (0.001, 0.002):
+        noisy = clean + np.random.default_rng(1).normal(0, level * radius, clean.shape)
+        assert 0.7 * level < estimate_noise(noisy) < 2.0 * level, level

@@ -235,6 +235,24 @@ def test_default_does_no_harm_on_a_procedural_surface(surface, sampling):
         assert ratio < 1.0, (level, ratio)
 
 
+def test_structure_weights_hold_unresolved_structure_in_place(stacked_sheets):
+    """The policy's per-point share of the cap: full on a noisy plane, none on
+    sheets closer than the point spacing; at noise 0 such a cloud is left where it is."""
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.pipeline import structure_weights
+
+    clean = stacked_sheets
+    radius = unit_sphere(clean).scale
+    noisy = clean + np.random.default_rng(1).normal(0, 0.001 * radius, clean.shape)
+    unit = unit_sphere(noisy).apply(noisy).astype(np.float32)
+    share = structure_weights(unit, 0.001)
+    assert share.shape == (len(clean),) and share.min() >= 0 and share.max() <= 1
+    assert share[:1200].mean() > 0.9 and share[1200:].mean() < 0.05
+    assert np.all(structure_weights(unit[:11], 0.001) == 1)
+    out = ipfn_fast.denoise(clean)
+    assert np.linalg.norm(out - clean, axis=1).mean() < 0.001 * radius
+
+
 def test_auto_cap_grows_with_the_noise_level():
     from ipfn_fast.pipeline import auto_cap
 

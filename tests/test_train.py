@@ -189,7 +189,8 @@ def test_clouds_denser_than_the_rule_are_seen_enlarged(tiny_mesh, tmp_path):
 
 
 def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
-    """--sigma-range, --low-share, --clean-share and --val-settings reach the run's
+    """--sigma-range, --low-share, --clean-share, --range-noise-share, --freeze-norm and
+    --val-settings reach the run's
     TrainConfig (saved in its checkpoint) and its log; bad values name the flag."""
     from ipfn_fast import cli
 
@@ -201,13 +202,15 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
                      "--batch-size", "1", "--steps", "1", "--val-every", "1", "--threads", "1",
                      "--val-points", "400", "--precision", "float32", "--no-progress",
                      "--sigma-range", "0.004,0.012", "--low-share", "0.5",
-                     "--clean-share", "0.2", "--val-settings", "scanline:0.003,poisson:0.005"])
+                     "--clean-share", "0.2", "--range-noise-share", "0.6", "--freeze-norm",
+                     "--val-settings", "scanline:0.003,poisson:0.005"])
     assert code == 0
     header = (out / "log.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["val_cd_scanline@0.003", "val_cd_poisson@0.005"]
     config = T.TrainConfig.from_dict(read_checkpoint(out / "checkpoint.safetensors")[1]["train_config"])
     assert config.sigma_range == (0.004, 0.012)
     assert (config.low_share, config.clean_share) == (0.5, 0.2)
+    assert config.range_noise_share == 0.6 and config.freeze_norm
     capsys.readouterr()
     for flag, value in (("--sigma-range", "0.01"), ("--val-settings", "poisson")):
         assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
@@ -229,6 +232,23 @@ def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path, balance):
                        loss_balance=balance)
     losses = [trainer.train_step()[0] for _ in range(40)]
     assert np.mean(losses[-8:]) < 0.7 * np.mean(losses[:8])
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_freeze_norm_keeps_the_running_statistics_and_still_learns(tiny_mesh, tmp_path, freeze):
+    trainer = _trainer(tiny_mesh, tmp_path, identity_start=False, freeze_norm=freeze)
+    norms = [m for m in trainer.model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    assert norms
+    stats = [m.running_mean.clone() for m in norms]
+    affine = [m.weight.detach().clone() for m in norms]
+    for _ in range(3):
+        trainer.train_step()
+    moved = [not torch.equal(m.running_mean, s) for m, s in zip(norms, stats)]
+    # Frozen: not one running mean moved; else every one did. The affine weights learn.
+    assert (not any(moved)) if freeze else all(moved)
+    assert any(not torch.equal(m.weight, a) for m, a in zip(norms, affine))
+    assert all(m.training for m in trainer.model.modules()
+               if not isinstance(m, torch.nn.BatchNorm1d))
 
 
 def test_precision_choice():

@@ -117,7 +117,13 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
                                    num_threads) for r in radii]
     # A low quantile skips neighbourhoods on sharp edges and thin parts, where even a
     # clean surface leaves a quadric residual; flat and smooth regions dominate it.
-    return [float(np.sqrt(np.quantile(v, quantile))) for v in var]
+    readings = [float(np.sqrt(np.quantile(v, quantile))) for v in var]
+    # The smallest fits (the 12 nearest points, radius 0): their spread tells noise, which
+    # is everywhere, from structure, which is local (see _MIXED_RATIO).
+    small = _core.quadric_variances(unit, idx, d2, np.float32(0.0), min(_SMALL_NEIGHBOURS, k),
+                                    num_threads)
+    q02, q05, q50 = np.sqrt(np.quantile(small, (0.02, 0.05, 0.5)))
+    return readings + [float(q02), float(q05 / q50) if q50 > 0 else 0.0]
 
 
 _MAX_NEIGHBOURS = 256
@@ -135,10 +141,28 @@ _HALF_RATIO = 0.9
 _THIN_RATIO = 1.5
 #: ... and the largest half-radius reading taken for a thin-parts cloud.
 _THIN_MAX = 0.01
+#: Neighbours of the smallest fits (quadric: 6 unknowns, so 6 degrees of freedom left).
+_SMALL_NEIGHBOURS = 12
+#: Their 5 % over 50 % quantile of the residual std: with noise spread over the surface it
+#: is about sqrt of a chi-square(6) ratio, 0.55 (on the training meshes at 10K and 50K
+#: points, Poisson-disk and scan lines, every level 0.25-3 %: 0.33-0.60, median 0.55-0.57).
+#: Far below it, most balls hold structure the sampling does not resolve (many parts, inner
+#: faces: a gear assembly at 10K points reads 4.3 % when clean) while the rest read clean,
+#: and the noise is at most what the cleanest balls read.
+_MIXED_RATIO = 0.3
+#: The 2 % quantile of the smallest fits' residual std over the true std, at 0.1-0.5 %
+#: noise on the same training clouds (medians 0.45, 0.435, 0.42). Above 1 % those fits
+#: follow the noise and read low, which is why this reading is only taken for mixed clouds.
+_SMALL_CAL = 0.44
+#: ... and below this reading it is taken for any cloud: on those training clouds the
+#: smallest reading at 0.5 % noise was 0.24 % (at 1 %: 0.32 %), so no cloud with noise in
+#: the network's range is read below it, while at 0.1 % the reading's median is 0.102 %.
+_SMALL_TRUSTED = 0.002
 
 
 def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
-                   num_queries: int = 1000, seed: int = 0, num_threads: int = -1) -> float:
+                   num_queries: int = 1000, seed: int = 0, num_threads: int = -1,
+                   small_fits: bool = True) -> float:
     """Estimates the noise level of a cloud of samples of a surface.
 
     For ``num_queries`` random points, fits a quadric height field over the local tangent
@@ -147,7 +171,12 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     isotropic Gaussian noise of std ``s`` reads about ``s``, is returned. The same is done
     in balls of half the radius; where the full radius reads more than 1.5x as much, its
     balls hold thin parts (two faces of a board) rather than noise and the half-radius
-    reading is returned (when it is below 1 %). Cost: one kNN query of ``num_queries x 256`` plus small dense
+    reading is returned (when it is below 1 %). Last, quadrics are fitted to each query's
+    12 nearest points: where the 5 % quantile of their residual std is below 0.3x the
+    median (noise on a surface gives about 0.55x), most balls hold unresolved structure
+    (many parts, inner faces) and the rest are clean, and the estimate is capped at the
+    cleanest balls' reading (their 2 % quantile, calibrated); that reading is also taken
+    when it is below 0.2 %, where it is the more accurate one. Cost: one kNN query of ``num_queries x 256`` plus small dense
     algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes).
 
     Args:
@@ -157,6 +186,9 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         num_queries: points sampled for the estimate.
         seed: which points are sampled.
         num_threads: threads of the kNN query (-1 = all).
+        small_fits: also read the 12-point fits (mixed clouds, the lowest levels). False
+            gives version 0.3's estimate: ``denoise``'s second-pass test reads its
+            filtered output with it, as its thresholds were chosen with it.
 
     Returns:
         Estimated noise std as a fraction of the unit-sphere radius (0.01 = 1 %).
@@ -181,16 +213,27 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
     unit = unit_sphere(arr).apply(arr).astype(np.float32)
-    full, half = (_calibrated(r) for r in _raw_noise_estimate(
+    raw_full, raw_half, small_q02, spread = _raw_noise_estimate(
         unit, (float(radius), 0.5 * float(radius)), float(quantile), int(num_queries),
-        int(seed), num_threads))
-    half /= _HALF_RATIO
+        int(seed), num_threads)
+    full, half = _calibrated(raw_full), _calibrated(raw_half) / _HALF_RATIO
     # Thin parts (a board's two faces, a chair's slats) and fine detail fill the ball of
     # `radius` with more than one surface and read as noise; half the radius sees one. On
     # a smooth surface both read alike (within about 10 %), so only a large disagreement
     # switches to the smaller ball (chair_model at noise 0: 2.26 % -> 0.05 %). Above 1 % the
     # half-radius fit starts to follow the noise itself and reads low: keep the full one.
-    return half if half * _THIN_RATIO < full and half < _THIN_MAX else full
+    estimate = half if half * _THIN_RATIO < full and half < _THIN_MAX else full
+    # Mixed clouds (most balls structure, some clean): the cleanest balls bound the noise.
+    # Seen on 14 of the 34 training meshes when clean (1002_tray_bottom's scan, fixed_top,
+    # octagonal_pocket: 0.26-0.83 % -> 0.00 %) and on two CAD parts at 0.1 % noise (0.41
+    # and 0.80 % -> 0.12 %); clouds with noise spread over them never went below 0.33.
+    # At the lowest levels the small fits read closer to the truth than the 24-256-point
+    # balls, whose curvature and edges add to the residual (m355 at 0.1 %: 0.18 -> 0.13 %),
+    # and a cap of half the noise is then set by the noise, not by the shape.
+    small = small_q02 / _SMALL_CAL
+    if small_fits and (spread < _MIXED_RATIO or small < _SMALL_TRUSTED):
+        estimate = min(estimate, small)
+    return estimate
 
 
 def _calibrated(raw: float) -> float:

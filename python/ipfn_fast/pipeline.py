@@ -63,6 +63,19 @@ AUTO_GUARD_BELOW = 0.015
 #: ``default`` (same architecture, trained with the noise-balanced loss): at 0.1-0.5 % noise
 #: they leave 2.5-4.4x less excess CD, at 1-2.5 % ``default`` is better (README).
 AUTO_LOW_NOISE_BELOW = 0.0075
+#: Where the policy caps the moves, each point's cap also shrinks with the residual std of a
+#: quadric fitted to its 12 nearest points (:func:`structure_weights`): full up to this
+#: many noise stds, none from ``STRUCTURE_FREEZE`` on. Noise alone leaves about 1 std
+#: (sqrt of chi-square(6) / 6: 98 % of balls below 2); far more is structure that the
+#: sampling does not resolve (inner faces, many small parts, sharp features), which a
+#: low-noise filter can only remove, so those points keep their place.
+STRUCTURE_FULL = 2.0
+STRUCTURE_FREEZE = 4.0
+#: ... for every cloud the policy projects (below ``AUTO_GUARD_BELOW``): on the do-no-harm
+#: grid, applying it up to 1.5 % rather than 0.75 % lowered Poisson-disk 0.5 % from 14.48
+#: to 13.91 (the gear assembly 27.5 -> 24.0) and left 1 % as it was (33.64; scan lines
+#: 24.10 -> 24.08).
+STRUCTURE_BELOW = AUTO_GUARD_BELOW
 #: The weights the policy switches to there (a shipped name or a path; evaluation scripts
 #: point it at a candidate to compare policies).
 LOW_NOISE_MODEL = "lownoise"
@@ -89,6 +102,8 @@ RESIDUAL_QUERIES = 250
 AUTO_MAX_PASSES = 2
 #: Neighbours of the PCA normals of the projection.
 NORMAL_K = 16
+#: Neighbours of the quadric fits of :func:`structure_weights` (6 unknowns, 6 left over).
+NORMAL_K_STRUCTURE = 12
 
 PAPER_SUPPORT = 1.0 / 3.0  # r_s = r / 3 (paper text); the published code uses r_s = r (1.0).
 
@@ -366,9 +381,10 @@ def _as_numpy64(points: Any) -> tuple[np.ndarray, str, Any]:
     return arr.astype(np.float64, copy=True), "numpy", arr.dtype
 
 
-def cap_displacement(before: np.ndarray, after: np.ndarray, max_move: float) -> np.ndarray:
+def cap_displacement(before: np.ndarray, after: np.ndarray, max_move) -> np.ndarray:
     """``after`` with every point's move from ``before`` shortened to at most ``max_move``
-    (same units), direction kept: the ``guard`` of :func:`denoise`. ``(N, 3)`` in and out."""
+    (same units; a number, or ``(N, 1)`` per point), direction kept: the ``guard`` of
+    :func:`denoise`. ``(N, 3)`` in and out."""
     step = after - before
     length = np.linalg.norm(step, axis=1, keepdims=True)
     return before + step * np.minimum(1.0, max_move / np.maximum(length, 1e-300))
@@ -383,6 +399,32 @@ def auto_cap(relative_noise: float) -> float:
     airborne LiDAR tiles at 0.01 %) a move of half the noise is all the evidence allows."""
     steps = math.log2(max(relative_noise, 1e-12) / 0.001)
     return float(min(2.0, max(0.5, 0.5 + 0.5 * steps)))
+
+
+def structure_weights(unit: np.ndarray, relative_noise: float, num_threads: int = -1) -> np.ndarray:
+    """Per-point share of the policy's cap, in [0, 1]: 1 where the quadric
+    fitted to a point's 12 nearest neighbours leaves a residual std of at most
+    ``STRUCTURE_FULL`` noise stds, 0 from ``STRUCTURE_FREEZE`` on, linear between.
+
+    Args:
+        unit: ``(N, 3)`` float32 points in the unit where ``relative_noise`` is measured.
+        relative_noise: the noise std in that unit (> 0).
+
+    Returns:
+        ``(N,)`` float64 weights (all 1 for fewer than 12 points: nothing to fit).
+    """
+    from ipfn_fast import _core
+
+    n = unit.shape[0]
+    if n < NORMAL_K_STRUCTURE or relative_noise <= 0:
+        return np.ones(n)
+    threads = ops._threads(num_threads)
+    idx, d2 = ops.knn(unit, unit, NORMAL_K_STRUCTURE, num_threads=num_threads)
+    residual = np.sqrt(np.asarray(_core.quadric_variances(
+        unit, idx, d2, np.float32(0.0), NORMAL_K_STRUCTURE, threads), dtype=np.float64))
+    ratio = residual / relative_noise
+    return np.clip((STRUCTURE_FREEZE - ratio) / (STRUCTURE_FREEZE - STRUCTURE_FULL), 0.0, 1.0)
+
 
 
 def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
@@ -459,6 +501,10 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     if policy:
         project = relative < AUTO_GUARD_BELOW
         max_move = auto_cap(relative) * sigma if project else None
+        if 0 < relative < STRUCTURE_BELOW:
+            share = structure_weights(first_norm.apply(work).astype(np.float32), relative,
+                                      num_threads)
+            max_move = max_move * share[:, None]
     else:
         project = False
         max_move = None if guard is None or guard == "auto" else float(guard) * sigma
@@ -557,11 +603,14 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             ``lownoise`` weights filter it, and below ``AUTO_GUARD_BELOW`` (1.5 %) every move
             is projected onto the output's local normal (:func:`project_on_normals`) and
             capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
-            0.8 % and above); noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A number c > 0: no
-            point moves farther than c times the estimated std (no projection, any model).
-            None: the network's output as is. Measured on the development split (README
-            "Do no harm"): at noise 0 the mean move is 0.05-0.08 % of the radius, at
-            0.25 % noise the mean CD is 1.0x the input's instead of 2.7-4.2x.
+            0.8 % and above), times each point's :func:`structure_weights` (no move where
+            a quadric over its 12 neighbours leaves 4 stds or more); noisier clouds get
+            the network's output as is. With any other ``model``, "auto" is no guard. A
+            number c > 0: no point moves farther than c times the estimated std (no
+            projection, any model). None: the network's output as is. Measured on the
+            development split (README "Do no harm"): at noise 0 the mean move is at most
+            0.003 % of the radius, at 0.25 % noise the mean CD is 0.92x the input's
+            (Poisson-disk; guard off: 2.7-4.2x).
         noise: the cloud's noise std in the units of the points (e.g. a sensor's
             specification), instead of the estimate, for ``guard``. A tiled run
             (:func:`ipfn_fast.denoise_file`) passes one estimate for the whole cloud, so that
@@ -662,8 +711,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             if not (policy and stitching and level < AUTO_REPEAT_INPUT_BELOW):
                 break
             # The residual in input units, and relative to the scale the network sees.
-            residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES,
-                                       num_threads=num_threads) * unit_sphere(work).scale)
+            # (A filtered output is smooth: the 12-point fits would read it as clean.)
+            residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
+                                       small_fits=False) * unit_sphere(work).scale)
             norm = normalization or network_normalization(work, num_threads=num_threads)
             if not AUTO_REPEAT_ABOVE < residual / norm.scale < AUTO_REPEAT_BELOW:
                 break

@@ -48,6 +48,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--balance-floor", type=float, default=0.002,
                         help="with --loss-balance noise: noise std (fraction of the unit "
                              "sphere) below which patches weigh the same (default 0.002)")
+    parser.add_argument("--freeze-norm", action="store_true",
+                        help="keep BatchNorm in eval mode while training (fine-tuning: "
+                             "the running statistics stay those of the starting weights)")
     parser.add_argument("--sigma-range", default=None,
                         help="LO,HI: main noise std range (fraction of the unit sphere; "
                              "default 0.005,0.03)")
@@ -55,6 +58,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
                         help="share of instances with low, log-uniform noise (default 0.3)")
     parser.add_argument("--clean-share", type=float, default=None,
                         help="share of noise-free instances (default 0.1)")
+    parser.add_argument("--range-noise-share", type=float, default=None,
+                        help="share of noisy instances whose noise lies along one viewing "
+                             "direction (default 0.25; v0.1 was trained with 0)")
     parser.add_argument("--val-settings", default=None,
                         help="SAMPLING:NOISE,...: validation settings (default "
                              "poisson:0.015,scanline:0.0025)")
@@ -84,6 +90,8 @@ def _noise_options(args: argparse.Namespace) -> dict:
         out["low_share"] = args.low_share
     if args.clean_share is not None:
         out["clean_share"] = args.clean_share
+    if args.range_noise_share is not None:
+        out["range_noise_share"] = args.range_noise_share
     if args.val_settings is not None:
         settings = []
         for item in str(args.val_settings).split(","):
@@ -140,6 +148,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                                plateau_patience=args.patience, precision=args.precision,
                                loss=args.loss, loss_balance=args.loss_balance,
                                balance_floor=args.balance_floor,
+                               freeze_norm=args.freeze_norm,
                                val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,

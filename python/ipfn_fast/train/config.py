@@ -41,6 +41,10 @@ class TrainConfig:
             :func:`ipfn_fast.train.loss.noise_balance`), so that low-noise and clean
             patches are learnt too.
         balance_floor: noise std (network units) below which patches weigh the same.
+        freeze_norm: keep every BatchNorm in eval mode while training (its running
+            statistics fixed, its affine weights still learnt), so a step trains the very
+            function that inference runs. For fine-tuning: batches that mix noise levels
+            and samplings give batch statistics far from the running ones.
         precision: "float32", "bfloat16" (autocast of the network's matmuls; positions,
             graph distances and the loss stay float32) or "auto" (bf16 where the CPU has
             AMX or AVX512-BF16, or on a CUDA GPU with bf16, else float32).
@@ -70,6 +74,7 @@ class TrainConfig:
     loss: str = "adaptive"
     loss_balance: str = "none"
     balance_floor: float = 0.002
+    freeze_norm: bool = False
     precision: str = "auto"
     patches_per_cloud: int = 32
     streams: int = 4

@@ -114,6 +114,10 @@ class Trainer:
     # -- one optimiser step ------------------------------------------------------------
     def train_step(self) -> tuple[float, list[float]]:
         self.model.train()
+        if self.config.freeze_norm:
+            for module in self.model.modules():
+                if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                    module.eval()
         noisy, clean, weights, sigma0 = self.sampler.batch(self.step)
         noisy, clean, weights = (t.to(self.device, non_blocking=True) for t in (noisy, clean, weights))
         with self._autocast():
