@@ -187,3 +187,26 @@ def test_mixed_clouds_read_the_noise_of_their_clean_part(stacked_sheets):
     for level in (0.001, 0.002):
         noisy = clean + np.random.default_rng(1).normal(0, level * radius, clean.shape)
         assert 0.7 * level < estimate_noise(noisy) < 2.0 * level, level
+
+
+def test_local_quadrics_project_onto_the_surface_and_share_the_fits():
+    """The policy's classical half: the points of a noisy sphere moved onto their 12-point
+    quadrics lie closer to it on average; the residuals are those of the estimator's fits."""
+    from ipfn_fast import _core, ops
+    from ipfn_fast.pipeline import local_quadrics
+
+    rng = np.random.default_rng(4)
+    sphere = rng.normal(size=(4000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    noisy = (sphere * (1 + rng.normal(0, 0.003, (4000, 1)))).astype(np.float32)
+    projected, residual = local_quadrics(noisy, num_threads=1)
+    before = np.abs(np.linalg.norm(noisy, axis=1) - 1)
+    after = np.abs(np.linalg.norm(projected, axis=1) - 1)
+    assert projected.shape == (4000, 3) and after.mean() < 0.75 * before.mean()  # measured 0.61x
+    idx, d2 = ops.knn(noisy, noisy, 12)
+    expect = _core.quadric_variances(noisy, idx, d2, np.float32(0.0), 12, 1)
+    np.testing.assert_allclose(residual, np.sqrt(expect))
+    again, _ = local_quadrics(noisy, num_threads=2)
+    np.testing.assert_array_equal(again, projected)
+    with pytest.raises(ValueError, match="queries"):
+        _core.quadric_projections(noisy, noisy[:10], idx, d2, np.float32(0.0), 12, 1)

@@ -181,11 +181,14 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     out = ipfn_fast.denoise(noisy)
     assert len(passes) == 2 and passes[0] is None
     once = ipfn_fast.denoise(noisy, niters=1)
-    residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES)
+    residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES, small_fits=False)
     assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
     assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
-    # The second pass is denoise on the first pass's output, given that residual.
-    np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
+    # The second pass is denoise on the first pass's output, given that residual, without
+    # the quadric half (which only a first pass takes).
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "QUADRIC_BELOW", 0.0)
+        np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
     passes.clear()
     light = add_noise(clean, "gaussian", 0.003, seed=8)
     ipfn_fast.denoise(light)
@@ -218,8 +221,8 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
 def test_default_does_no_harm_on_a_procedural_surface(surface, sampling):
     """The do-no-harm grid in small: the bumpy torus (not a training mesh), 5000 points,
     Poisson-disk and scan-line sampled. At noise 0 the default moves points by less than
-    0.1 % of the unit-sphere radius on average; from 0.25 % to 2 % noise it lowers the CD.
-    (At 0.1 % it is not yet met: this surface comes out at 1.002-1.003x its input's CD.)"""
+    0.1 % of the unit-sphere radius on average; from 0.1 % to 2 % noise it lowers the CD
+    (at 0.1 %: 0.91x, measured; 1.002x before the policy's quadric half, version 0.3)."""
     from ipfn_fast.geometry import unit_sphere
     from ipfn_fast.sampling import sample_scanlines
 
@@ -229,7 +232,7 @@ def test_default_does_no_harm_on_a_procedural_surface(surface, sampling):
     radius = unit_sphere(clean).scale
     out = ipfn_fast.denoise(clean)
     assert np.linalg.norm(out - clean, axis=1).mean() < 0.001 * radius
-    for level in (0.0025, 0.005, 0.01, 0.02):
+    for level in (0.001, 0.0025, 0.005, 0.01, 0.02):
         noisy = add_noise(clean, "gaussian", level, seed=5)
         ratio = chamfer_distance(ipfn_fast.denoise(noisy), clean) / chamfer_distance(noisy, clean)
         assert ratio < 1.0, (level, ratio)

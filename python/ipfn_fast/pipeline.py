@@ -71,11 +71,22 @@ AUTO_LOW_NOISE_BELOW = 0.0075
 #: low-noise filter can only remove, so those points keep their place.
 STRUCTURE_FULL = 2.0
 STRUCTURE_FREEZE = 4.0
-#: ... for every cloud the policy projects (below ``AUTO_GUARD_BELOW``): on the do-no-harm
-#: grid, applying it up to 1.5 % rather than 0.75 % lowered Poisson-disk 0.5 % from 14.48
-#: to 13.91 (the gear assembly 27.5 -> 24.0) and left 1 % as it was (33.64; scan lines
-#: 24.10 -> 24.08).
-STRUCTURE_BELOW = AUTO_GUARD_BELOW
+#: It applies to every cloud the policy projects (below ``AUTO_GUARD_BELOW``): on the
+#: do-no-harm grid, applying it up to 1.5 % rather than 0.75 % lowered Poisson-disk 0.5 %
+#: from 14.48 to 13.91 (the gear assembly 27.5 -> 24.0) and left 1 % as it was (33.64;
+#: scan lines 24.10 -> 24.08).
+#: There the output is this share of the local quadrics' capped moves (a jet smoothing of
+#: degree 2 over 12 neighbours, :func:`local_quadrics`) plus the rest of the network's:
+#: on 6 training and validation meshes at 10K points (Poisson-disk and scan lines, 0.1-1 %
+#: noise) the mean of the two beat each alone at 0.25-1 % (scan lines 0.5 %: 7.74 against
+#: 8.29 for the network and 8.17 for the quadrics; CGAL's jet, k = 12: 8.06); shares 0.35,
+#: 0.65 and 0.8 were each within 2-6 % of it, better at one level and worse at another.
+QUADRIC_SHARE = 0.5
+#: ... on the first pass of clouds that read below this (the low-noise weights' range).
+#: Up to 1.5 % it helped at 10K points (scan lines 1 %: 24.08 -> 23.27) but at 50K, where
+#: 12 neighbours span little more than the noise, it raised the paper protocol's CD (1 %:
+#: 11.63 -> 12.49; on the second pass at 2.5 %: 23.79 -> 25.79).
+QUADRIC_BELOW = AUTO_LOW_NOISE_BELOW
 #: The weights the policy switches to there (a shipped name or a path; evaluation scripts
 #: point it at a candidate to compare policies).
 LOW_NOISE_MODEL = "lownoise"
@@ -401,30 +412,49 @@ def auto_cap(relative_noise: float) -> float:
     return float(min(2.0, max(0.5, 0.5 + 0.5 * steps)))
 
 
-def structure_weights(unit: np.ndarray, relative_noise: float, num_threads: int = -1) -> np.ndarray:
-    """Per-point share of the policy's cap, in [0, 1]: 1 where the quadric
-    fitted to a point's 12 nearest neighbours leaves a residual std of at most
-    ``STRUCTURE_FULL`` noise stds, 0 from ``STRUCTURE_FREEZE`` on, linear between.
+def local_quadrics(unit: np.ndarray, num_threads: int = -1) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric height fits over every point's ``NORMAL_K_STRUCTURE`` (12) nearest points (PCA
+    frame, least squares, in the Rust core): each point moved along the fit's normal onto
+    its fit (a jet smoothing of degree 2, the classical half of the policy's output), and
+    the fit's residual std.
+
+    Args:
+        unit: ``(N, 3)`` float32 points, N >= 12.
+
+    Returns:
+        ``(N, 3)`` float32 projected points and ``(N,)`` float64 residual stds, in the units
+        of ``unit``.
+    """
+    from ipfn_fast import _core
+
+    k = NORMAL_K_STRUCTURE
+    idx, d2 = ops.knn(unit, unit, k, num_threads=num_threads)
+    projected, variance = _core.quadric_projections(unit, unit, idx, d2, np.float32(0.0), k,
+                                                    ops._threads(num_threads))
+    return projected, np.sqrt(np.asarray(variance, dtype=np.float64))
+
+
+def structure_weights(unit: np.ndarray, relative_noise: float, num_threads: int = -1,
+                      residual: np.ndarray | None = None) -> np.ndarray:
+    """Per-point share of the policy's cap, in [0, 1]: 1 where the quadric fitted to a
+    point's 12 nearest neighbours leaves a residual std of at most ``STRUCTURE_FULL`` noise
+    stds, 0 from ``STRUCTURE_FREEZE`` on, linear between.
 
     Args:
         unit: ``(N, 3)`` float32 points in the unit where ``relative_noise`` is measured.
         relative_noise: the noise std in that unit (> 0).
+        residual: the fits' residual stds (:func:`local_quadrics`), if already computed.
 
     Returns:
         ``(N,)`` float64 weights (all 1 for fewer than 12 points: nothing to fit).
     """
-    from ipfn_fast import _core
-
     n = unit.shape[0]
     if n < NORMAL_K_STRUCTURE or relative_noise <= 0:
         return np.ones(n)
-    threads = ops._threads(num_threads)
-    idx, d2 = ops.knn(unit, unit, NORMAL_K_STRUCTURE, num_threads=num_threads)
-    residual = np.sqrt(np.asarray(_core.quadric_variances(
-        unit, idx, d2, np.float32(0.0), NORMAL_K_STRUCTURE, threads), dtype=np.float64))
+    if residual is None:
+        residual = local_quadrics(unit, num_threads)[1]
     ratio = residual / relative_noise
     return np.clip((STRUCTURE_FREEZE - ratio) / (STRUCTURE_FREEZE - STRUCTURE_FULL), 0.0, 1.0)
-
 
 
 def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
@@ -466,7 +496,8 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
                    niters: int, normalization: Normalization | None, patch_size: int,
                    seed_k: float, stitching: bool, weight_support: float,
                    device: torch.device, batch_size: int | None, num_threads: int,
-                   progress: bool, precision: str, fast: bool) -> tuple[np.ndarray, float]:
+                   progress: bool, precision: str, fast: bool,
+                   quadric_half: bool = True) -> tuple[np.ndarray, float]:
     """``niters`` passes of :func:`denoise` over the finite, non-outlier rows ``work``
     (``(M, 3)`` float64, input units) with one decision of the policy: the noise estimate,
     the weights, the projection and the cap are chosen once, before the first pass.
@@ -501,19 +532,26 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     if policy:
         project = relative < AUTO_GUARD_BELOW
         max_move = auto_cap(relative) * sigma if project else None
-        if 0 < relative < STRUCTURE_BELOW:
-            share = structure_weights(first_norm.apply(work).astype(np.float32), relative,
-                                      num_threads)
-            max_move = max_move * share[:, None]
     else:
         project = False
         max_move = None if guard is None or guard == "auto" else float(guard) * sigma
+    # Where the policy projects, the cap is shared out per point by the residual of local
+    # quadrics (structure_weights); on the first pass of a low-noise cloud the output is
+    # also the mean of the network's and the quadrics' capped moves (QUADRIC_SHARE).
+    structure = (policy and project and stitching and relative > 0
+                 and work.shape[0] >= NORMAL_K_STRUCTURE)
+    quadrics = structure and quadric_half and relative < QUADRIC_BELOW
     for it in range(int(niters)):
         if normalization is None and it > 0:
             unit, norm = normalize(work, num_threads)
         else:
             norm = first_norm
             unit = norm.apply(work).astype(np.float32)
+        step_cap = max_move
+        if structure:
+            fitted, residual = local_quadrics(unit, num_threads)
+            step_cap = max_move * structure_weights(unit, relative * first_norm.scale
+                                                    / norm.scale, residual=residual)[:, None]
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,
@@ -521,7 +559,11 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         if project and stitching:
             filtered = project_on_normals(unit, filtered, num_threads=num_threads)
         moved = norm.restore(filtered)
-        work = moved if max_move is None else cap_displacement(work, moved, max_move)
+        moved = moved if step_cap is None else cap_displacement(work, moved, step_cap)
+        if quadrics:
+            smoothed = cap_displacement(work, norm.restore(fitted), step_cap)
+            moved = (1.0 - QUADRIC_SHARE) * moved + QUADRIC_SHARE * smoothed
+        work = moved
 
     return work, relative
 
@@ -604,12 +646,13 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             is projected onto the output's local normal (:func:`project_on_normals`) and
             capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
             0.8 % and above), times each point's :func:`structure_weights` (no move where
-            a quadric over its 12 neighbours leaves 4 stds or more); noisier clouds get
-            the network's output as is. With any other ``model``, "auto" is no guard. A
+            a quadric over its 12 neighbours leaves 4 stds or more), and averaged with the
+            same capped move onto that quadric (:func:`local_quadrics`, ``QUADRIC_SHARE``);
+            noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A
             number c > 0: no point moves farther than c times the estimated std (no
             projection, any model). None: the network's output as is. Measured on the
             development split (README "Do no harm"): at noise 0 the mean move is at most
-            0.003 % of the radius, at 0.25 % noise the mean CD is 0.92x the input's
+            0.002 % of the radius, at 0.25 % noise the mean CD is 0.85x the input's
             (Poisson-disk; guard off: 2.7-4.2x).
         noise: the cloud's noise std in the units of the points (e.g. a sensor's
             specification), instead of the estimate, for ``guard``. A tiled run
@@ -718,7 +761,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             if not AUTO_REPEAT_ABOVE < residual / norm.scale < AUTO_REPEAT_BELOW:
                 break
             # The pass sees the output at the scale just measured (computed once).
-            work, level = run(work, noise=residual, niters=1, normalization=norm)
+            work, level = run(work, noise=residual, niters=1, normalization=norm,
+                              quadric_half=False)
 
     result = pts64.copy()
     result[keep] = work

@@ -74,17 +74,7 @@ pub fn quadric_variances(
     min_neighbours: usize,
     num_threads: i64,
 ) -> Result<Vec<f64>> {
-    if k == 0 || idx.len() != d2.len() || !idx.len().is_multiple_of(k) {
-        return invalid(format!(
-            "idx and d2 must be (Q, k) arrays of one shape with k > 0, got {} and {} values for k = {k}",
-            idx.len(),
-            d2.len()
-        ));
-    }
-    check_indices("idx", idx, points.len())?;
-    if !(radius2.is_finite() && radius2 >= 0.0) {
-        return invalid(format!("radius2 must be finite and >= 0, got {radius2}"));
-    }
+    check_fit_args(points, idx, d2, k, radius2)?;
     with_threads(num_threads, || {
         let mut out = vec![0f64; idx.len() / k];
         out.par_iter_mut()
@@ -98,6 +88,28 @@ pub fn quadric_variances(
     })
 }
 
+/// The neighbour arrays of the quadric fits: `(Q, k)` each, indices into `points`.
+fn check_fit_args(
+    points: &[[f32; 3]],
+    idx: &[i64],
+    d2: &[f32],
+    k: usize,
+    radius2: f32,
+) -> Result<()> {
+    if k == 0 || idx.len() != d2.len() || !idx.len().is_multiple_of(k) {
+        return invalid(format!(
+            "idx and d2 must be (Q, k) arrays of one shape with k > 0, got {} and {} values for k = {k}",
+            idx.len(),
+            d2.len()
+        ));
+    }
+    check_indices("idx", idx, points.len())?;
+    if !(radius2.is_finite() && radius2 >= 0.0) {
+        return invalid(format!("radius2 must be finite and >= 0, got {radius2}"));
+    }
+    Ok(())
+}
+
 fn quadric_variance(
     points: &[[f32; 3]],
     idx: &[i64],
@@ -105,6 +117,80 @@ fn quadric_variance(
     radius2: f32,
     min_neighbours: usize,
 ) -> f64 {
+    fit_quadric(points, idx, d2, radius2, min_neighbours).variance
+}
+
+/// Projections onto fitted quadrics, the classical half of `denoise`'s low-noise policy:
+/// for each query `q` the height field of [`quadric_variances`] is fitted to its
+/// neighbourhood (`idx[q]`, `d2[q]`, `radius2`, `min_neighbours` as there) and
+/// `queries[q]` is moved along the fit's normal onto it: `(u, v, h)` in the fit's frame
+/// becomes `(u, v, h_fit(u, v))`. Returns the projected queries (float32) and the fits'
+/// residual variances (float64, the same values as [`quadric_variances`]).
+///
+/// `queries`: `(Q, 3)`; `idx`, `d2`: `(Q, k)` row-major.
+#[allow(clippy::too_many_arguments)]
+pub fn quadric_projections(
+    points: &[[f32; 3]],
+    queries: &[[f32; 3]],
+    idx: &[i64],
+    d2: &[f32],
+    k: usize,
+    radius2: f32,
+    min_neighbours: usize,
+    num_threads: i64,
+) -> Result<(Vec<[f32; 3]>, Vec<f64>)> {
+    check_points("queries", queries)?;
+    if k == 0 || idx.len() != queries.len() * k {
+        return invalid(format!(
+            "idx must be a (Q, k) array with Q = {} queries and k > 0, got {} values for k = {k}",
+            queries.len(),
+            idx.len()
+        ));
+    }
+    check_fit_args(points, idx, d2, k, radius2)?;
+    with_threads(num_threads, || {
+        let mut out = vec![([0f32; 3], 0f64); queries.len()];
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(64)
+            .for_each(|(q, o)| {
+                let (nb, dist) = (&idx[q * k..(q + 1) * k], &d2[q * k..(q + 1) * k]);
+                let fit = fit_quadric(points, nb, dist, radius2, min_neighbours);
+                let p = fit.project(&vec3(&queries[q]));
+                *o = ([p.x as f32, p.y as f32, p.z as f32], fit.variance);
+            });
+        Ok(out.into_iter().unzip())
+    })
+}
+
+/// A quadric height field `h = c . [u^2, u v, v^2, u, v, 1]` over the PCA frame of a
+/// neighbourhood (`mean`, `normal`, tangents `tu`, `tv`) and its residual variance.
+struct QuadricFit {
+    mean: Vector3<f64>,
+    normal: Vector3<f64>,
+    tu: Vector3<f64>,
+    tv: Vector3<f64>,
+    coef: Vector6<f64>,
+    variance: f64,
+}
+
+impl QuadricFit {
+    /// `p` moved along the normal onto the fitted surface.
+    fn project(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        let l = p - self.mean;
+        let (h, u, v) = (l.dot(&self.normal), l.dot(&self.tu), l.dot(&self.tv));
+        let fitted = Vector6::new(u * u, u * v, v * v, u, v, 1.0).dot(&self.coef);
+        p + self.normal * (fitted - h)
+    }
+}
+
+fn fit_quadric(
+    points: &[[f32; 3]],
+    idx: &[i64],
+    d2: &[f32],
+    radius2: f32,
+    min_neighbours: usize,
+) -> QuadricFit {
     let members: Vec<Vector3<f64>> = idx
         .iter()
         .zip(d2)
@@ -145,7 +231,14 @@ fn quadric_variance(
         .or_else(|| gram.lu().solve(&rhs))
         .unwrap_or_else(Vector6::zeros);
     let resid: f64 = rows.iter().map(|(d, h)| (h - d.dot(&coef)).powi(2)).sum();
-    resid / (count - 6.0).max(1.0)
+    QuadricFit {
+        mean,
+        normal,
+        tu,
+        tv,
+        coef,
+        variance: resid / (count - 6.0).max(1.0),
+    }
 }
 
 fn vec3(p: &[f32; 3]) -> Vector3<f64> {
@@ -196,6 +289,50 @@ mod tests {
                 assert!((o[2] - 0.05).abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn projects_onto_the_fitted_quadric() {
+        // A clean paraboloid z = 0.3 (x^2 + y^2) on a 21 x 21 grid; every query is a grid
+        // point lifted by 0.01 along z, with its 12 nearest grid points as the neighbours.
+        let grid: Vec<[f32; 3]> = (0..441)
+            .map(|i| {
+                let (x, y) = ((i % 21) as f32 * 0.05 - 0.5, (i / 21) as f32 * 0.05 - 0.5);
+                [x, y, 0.3 * (x * x + y * y)]
+            })
+            .collect();
+        let tree = KdTree::new(&grid);
+        let (k, mut scratch) = (12, Scratch::default());
+        let (mut idx, mut d2) = (vec![0i64; 441 * k], vec![0f32; 441 * k]);
+        for (q, p) in grid.iter().enumerate() {
+            let (i, d) = (&mut idx[q * k..(q + 1) * k], &mut d2[q * k..(q + 1) * k]);
+            tree.knn_into(p, k, &mut scratch, i, d);
+        }
+        let lifted: Vec<[f32; 3]> = grid.iter().map(|p| [p[0], p[1], p[2] + 0.01]).collect();
+        let expect = quadric_variances(&grid, &idx, &d2, k, 0.0, k, 1).unwrap();
+        for threads in [1, 2] {
+            let (out, var) =
+                quadric_projections(&grid, &lifted, &idx, &d2, k, 0.0, k, threads).unwrap();
+            assert_eq!(var, expect);
+            for (o, p) in out.iter().zip(&grid) {
+                // On the surface (the fit is exact), within the lift of its grid point (the
+                // move is along the fit's normal, tilted where the neighbours are one-sided).
+                assert!(
+                    (o[2] - 0.3 * (o[0] * o[0] + o[1] * o[1])).abs() < 1e-5,
+                    "{o:?}"
+                );
+                let d =
+                    ((o[0] - p[0]).powi(2) + (o[1] - p[1]).powi(2) + (o[2] - p[2]).powi(2)).sqrt();
+                assert!(d < 0.01, "{o:?} vs {p:?}");
+            }
+            assert!(
+                var.iter().all(|&v| v < 1e-8),
+                "{:?}",
+                var.iter().cloned().fold(0.0, f64::max)
+            );
+        }
+        assert!(quadric_projections(&grid, &lifted[..3], &idx, &d2, k, 0.0, k, 1).is_err());
+        assert!(quadric_projections(&grid, &lifted, &idx[1..], &d2, k, 0.0, k, 1).is_err());
     }
 
     #[test]

@@ -184,6 +184,47 @@ fn quadric_variances<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// quadric_projections(points (N, 3) float32, queries (Q, 3) float32, idx (Q, k) int64,
+///     d2 (Q, k) float32, radius2, min_neighbours, num_threads=-1)
+///     -> ((Q, 3) float32, (Q,) float64): each query moved along the normal onto the quadric
+/// fitted to its neighbours (the fits of `quadric_variances`), and the fits' variances
+#[pyfunction]
+#[pyo3(signature = (points, queries, idx, d2, radius2, min_neighbours, num_threads=-1))]
+#[allow(clippy::too_many_arguments)]
+fn quadric_projections<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'_, f32>,
+    queries: PyReadonlyArray2<'_, f32>,
+    idx: PyReadonlyArray2<'_, i64>,
+    d2: PyReadonlyArray2<'_, f32>,
+    radius2: f32,
+    min_neighbours: usize,
+    num_threads: i64,
+) -> PyResult<(Dist2<'py>, Bound<'py, numpy::PyArray1<f64>>)> {
+    let p = points3("points", &points)?;
+    let q = points3("queries", &queries)?;
+    if idx.shape() != d2.shape() || idx.shape()[0] != q.len() {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "idx {:?} and d2 {:?} must both be (Q, k) with Q = {} queries",
+            idx.shape(),
+            d2.shape(),
+            q.len()
+        )));
+    }
+    let k = idx.shape()[1];
+    let (i, d) = (flat("idx", &idx)?, flat("d2", &d2)?);
+    let (moved, var) = py
+        .detach(|| {
+            normals::quadric_projections(p, q, i, d, k, radius2, min_neighbours, num_threads)
+        })
+        .map_err(to_py)?;
+    let n = moved.len();
+    Ok((
+        matrix(py, moved.into_iter().flatten().collect(), n, 3)?,
+        var.into_pyarray(py),
+    ))
+}
+
 /// patch_weights(sq_dists (R, P) float32, support, num_threads=-1) -> (R, P) float32
 #[pyfunction]
 #[pyo3(signature = (sq_dists, support, num_threads=-1))]
@@ -262,6 +303,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
     m.add_function(wrap_pyfunction!(project_on_normals, m)?)?;
     m.add_function(wrap_pyfunction!(quadric_variances, m)?)?;
+    m.add_function(wrap_pyfunction!(quadric_projections, m)?)?;
     m.add_function(wrap_pyfunction!(batched_knn, m)?)?;
     Ok(())
 }
