@@ -102,8 +102,9 @@ def test_bfloat16_matches_float32_on_a_real_scan():
 def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     """guard=c: no point moves farther than c x the estimated noise; on a very clean input
     (0.1 %) that keeps the shipped weights from roughening it. The default policy ("auto":
-    low-noise weights, moves projected on the normals and capped at 0.5 x at this noise)
-    does better still."""
+    low-noise weights, moves projected on the normals, averaged with local quadric
+    projections and capped at auto_bound = 1.2 x at this noise) does better still."""
+    from ipfn_fast import pipeline
     from ipfn_fast.geometry import unit_sphere
     from ipfn_fast.noise import estimate_noise
 
@@ -114,7 +115,10 @@ def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     auto = ipfn_fast.denoise(noisy, precision="float32")
     limit = 1.5 * estimate_noise(noisy) * unit_sphere(noisy).scale
     assert np.linalg.norm(guarded - noisy, axis=1).max() <= limit * (1 + 1e-9)
-    assert np.linalg.norm(auto - noisy, axis=1).max() <= limit / 3 * (1 + 1e-9)
+    level = estimate_noise(noisy) * unit_sphere(noisy).scale
+    relative = level / pipeline.network_normalization(noisy).scale
+    assert pipeline.auto_bound(relative) == pytest.approx(1.2)
+    assert np.linalg.norm(auto - noisy, axis=1).max() <= 1.2 * level * (1 + 1e-9)
     assert chamfer_distance(guarded, clean) < 0.5 * chamfer_distance(free, clean)
     assert chamfer_distance(auto, clean) < 0.8 * chamfer_distance(guarded, clean)
     with pytest.raises(ValueError, match="guard"):
@@ -152,7 +156,7 @@ def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, mo
         out = ipfn_fast.denoise(noisy, noise=level * radius, niters=1)
         assert chosen[-1] == weights and len(projected) == proj, level
         if proj:
-            cap = pipeline.auto_cap(level) * level * radius
+            cap = pipeline.auto_bound(level) * level * radius
             assert np.linalg.norm(out - noisy, axis=1).max() <= cap * (1 + 1e-9)
     # Above the thresholds "auto" is exactly the network's output.
     np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=0.02 * radius, niters=1),
@@ -261,6 +265,11 @@ def test_auto_cap_grows_with_the_noise_level():
 
     assert auto_cap(0.0) == auto_cap(1e-4) == auto_cap(0.001) == 0.5
     assert auto_cap(0.002) == 1.0 and auto_cap(0.004) == 1.5 and auto_cap(0.02) == 2.0
+    # With the quadric half (below 0.75 %): 0.3 x 0.5 + 0.7 x 1.5 at 0.1 %, 1.5 at 0.4 %.
+    from ipfn_fast.pipeline import auto_bound
+
+    assert auto_bound(0.001) == pytest.approx(1.2) and auto_bound(0.004) == pytest.approx(1.5)
+    assert auto_bound(0.01) == auto_cap(0.01) == 2.0
 
 
 def test_project_on_normals_keeps_only_the_normal_component():

@@ -82,6 +82,13 @@ STRUCTURE_FREEZE = 4.0
 #: 8.29 for the network and 8.17 for the quadrics; CGAL's jet, k = 12: 8.06); shares 0.35,
 #: 0.65 and 0.8 were each within 2-6 % of it, better at one level and worse at another.
 QUADRIC_SHARE = 0.5
+#: ... and this share where the cap is below 1 std (noise under 0.2 %), with the quadrics'
+#: moves capped at no less than ``QUADRIC_MIN_CAP`` stds (times the structure share): at
+#: the lowest noise the quadric is the better half and half a std held it back. On the
+#: same 6 meshes at 0.1 % noise: Poisson-disk 0.570 -> 0.538, scan lines 0.541 -> 0.502
+#: (input 0.600 / 0.592); 0.25 % and 0.5 % within 0.2 %.
+QUADRIC_SHARE_CLEANEST = 0.7
+QUADRIC_MIN_CAP = 1.5
 #: ... on the first pass of clouds that read below this (the low-noise weights' range).
 #: Up to 1.5 % it helped at 10K points (scan lines 1 %: 24.08 -> 23.27) but at 50K, where
 #: 12 neighbours span little more than the noise, it raised the paper protocol's CD (1 %:
@@ -457,6 +464,19 @@ def structure_weights(unit: np.ndarray, relative_noise: float, num_threads: int 
     return np.clip((STRUCTURE_FREEZE - ratio) / (STRUCTURE_FREEZE - STRUCTURE_FULL), 0.0, 1.0)
 
 
+def auto_bound(relative_noise: float) -> float:
+    """The farthest a point moves under ``guard="auto"`` in one pass, in noise stds, for a
+    noise std ``relative_noise`` below ``AUTO_GUARD_BELOW`` (fraction of the network's
+    radius): the cap :func:`auto_cap`, or below ``QUADRIC_BELOW`` the weighted mean of it
+    (the network's half) and the quadrics' cap (at least ``QUADRIC_MIN_CAP``): 1.2 at 0.1 %.
+    The structure share only lowers it."""
+    cap = auto_cap(relative_noise)
+    if not 0 < relative_noise < QUADRIC_BELOW:
+        return cap
+    weight = QUADRIC_SHARE if cap >= 1 else QUADRIC_SHARE_CLEANEST
+    return (1.0 - weight) * cap + weight * max(cap, QUADRIC_MIN_CAP)
+
+
 def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
                        num_threads: int = -1) -> np.ndarray:
     """``after`` with every point's move from ``before`` replaced by its component along the
@@ -550,8 +570,9 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         step_cap = max_move
         if structure:
             fitted, residual = local_quadrics(unit, num_threads)
-            step_cap = max_move * structure_weights(unit, relative * first_norm.scale
-                                                    / norm.scale, residual=residual)[:, None]
+            share = structure_weights(unit, relative * first_norm.scale / norm.scale,
+                                      residual=residual)[:, None]
+            step_cap = max_move * share
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,
@@ -560,9 +581,11 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
             filtered = project_on_normals(unit, filtered, num_threads=num_threads)
         moved = norm.restore(filtered)
         moved = moved if step_cap is None else cap_displacement(work, moved, step_cap)
-        if quadrics:
-            smoothed = cap_displacement(work, norm.restore(fitted), step_cap)
-            moved = (1.0 - QUADRIC_SHARE) * moved + QUADRIC_SHARE * smoothed
+        if quadrics:  # (the farthest move is then auto_bound(relative) stds)
+            stds = max(auto_cap(relative), QUADRIC_MIN_CAP)
+            smoothed = cap_displacement(work, norm.restore(fitted), stds * sigma * share)
+            weight = QUADRIC_SHARE if auto_cap(relative) >= 1 else QUADRIC_SHARE_CLEANEST
+            moved = (1.0 - weight) * moved + weight * smoothed
         work = moved
 
     return work, relative
@@ -647,12 +670,13 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
             0.8 % and above), times each point's :func:`structure_weights` (no move where
             a quadric over its 12 neighbours leaves 4 stds or more), and averaged with the
-            same capped move onto that quadric (:func:`local_quadrics`, ``QUADRIC_SHARE``);
+            move onto that quadric (:func:`local_quadrics`, ``QUADRIC_SHARE``, capped at
+            no less than 1.5 stds times the same share);
             noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A
             number c > 0: no point moves farther than c times the estimated std (no
             projection, any model). None: the network's output as is. Measured on the
             development split (README "Do no harm"): at noise 0 the mean move is at most
-            0.002 % of the radius, at 0.25 % noise the mean CD is 0.85x the input's
+            0.011 % of the radius, at 0.25 % noise the mean CD is 0.85x the input's
             (Poisson-disk; guard off: 2.7-4.2x).
         noise: the cloud's noise std in the units of the points (e.g. a sensor's
             specification), instead of the estimate, for ``guard``. A tiled run
