@@ -12,6 +12,12 @@
 # (ignored once the run folder has a checkpoint). Without the balance (runs v2, with a
 # patch radius, and v3_plain) the validation score got worse than v0.1's: low-noise
 # patches weighed ~1/600 of 2.5 % ones in the plain mean and taught nothing (model card).
+# Run v5_high (v0.4 session: a high-noise expert on the v3 data, noise 0.5-3 % only, the
+# paper's loss, from v0.1) resumes with:
+#   RUN_DIR=runs/v5_high LR=5e-5 LOSS_BALANCE=none scripts/train_default.sh \
+#     --sigma-range 0.005,0.03 --low-share 0 --clean-share 0 \
+#     --val-settings poisson:0.015,scanline:0.02 --seed 5
+# (v0.1 scores 0.510 on those settings and seed: scripts/val_score.py ... --seed 5).
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
