@@ -246,6 +246,29 @@ def run_nearest(repeats: int) -> None:
     record("W5 nearest k=1", 60_000, "pykdtree (build+query)", t, t_ours)
 
 
+def run_jet(n: int, repeats: int) -> None:
+    """W6: a degree-2 jet smoothing over 12 neighbours, the quadric half of denoise's
+    low-noise policy (kNN + one quadric fit and projection per point) against CGAL's
+    jet_smooth_point_set (k = 12, its own kNN), on the same cloud; the mean distance of the
+    two outputs says they compute the same thing."""
+    from ipfn_fast.evaluate import jet_method
+    from ipfn_fast.pipeline import local_quadrics
+
+    pts = surface_cloud(n)
+    t_ours = timeit(lambda: local_quadrics(pts), repeats)
+    ours = local_quadrics(pts)[0]
+    record("W6 jet smoothing k=12", n, "ipfn_fast local_quadrics", t_ours, None)
+    try:
+        jet = jet_method(12)
+    except ImportError as err:
+        print(f"W6: CGAL not installed, peer skipped ({err})")
+        return
+    t = timeit(lambda: jet(pts), max(1, repeats // 2))
+    gap = float(np.linalg.norm(jet(pts) - ours, axis=1).mean())
+    record("W6 jet smoothing k=12", n, "CGAL jet_smooth_point_set", t, t_ours,
+           f"mean |ours - CGAL| {gap:.2e} (noise 2e-2)")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -254,7 +277,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=5, help="runs per timing (median)")
     ap.add_argument(
         "--only",
-        default="W1,W2,W3,W4,W5",
+        default="W1,W2,W3,W4,W5,W6",
         help="comma-separated workloads to run, e.g. --only W4 (default: all)",
     )
     args = ap.parse_args(argv)
@@ -265,6 +288,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'workload':<22} {'N':>9} {'implementation':<34} {'median':>13} {'x ours':>10}")
     for n in sizes:
         run_size(n, args.repeats, bw, only)
+        if "W6" in only:
+            run_jet(n, args.repeats)
     if "W5" in only:
         run_nearest(args.repeats)
 

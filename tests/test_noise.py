@@ -177,7 +177,7 @@ def test_mixed_clouds_read_the_noise_of_their_clean_part(stacked_sheets):
 
     clean = stacked_sheets
     unit = unit_sphere(clean).apply(clean).astype(np.float32)
-    full, half, _, spread = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
+    (full, half), _, spread = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
     # The balls of the 24-256-point fits read the sheets as noise of ~2-3 % ...
     assert _calibrated(full) > 0.02 and _calibrated(half) > 0.01 and spread < 0.3
     # ... the estimate is the clean plane's (without the small fits: version 0.3's).

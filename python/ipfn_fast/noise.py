@@ -100,9 +100,15 @@ def parse_noise_spec(spec: str) -> tuple[str, float]:
 
 
 def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
-                        num_queries: int, seed: int, num_threads: int) -> list[float]:
-    """Uncalibrated estimates on unit-sphere points, one per radius (one kNN query for
-    all); see :func:`estimate_noise`."""
+                        num_queries: int, seed: int,
+                        num_threads: int) -> tuple[list[float], float, float]:
+    """Uncalibrated readings on unit-sphere points (one kNN query for all); see
+    :func:`estimate_noise`.
+
+    Returns:
+        ``(readings, small_q02, spread)``: one reading per radius; the 2 % quantile of the
+        12-point fits' residual std; their 5 % over 50 % quantile (0 when the median is 0).
+    """
     from ipfn_fast import _core, ops
 
     n = unit.shape[0]
@@ -123,7 +129,7 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
     small = _core.quadric_variances(unit, idx, d2, np.float32(0.0), min(_SMALL_NEIGHBOURS, k),
                                     num_threads)
     q02, q05, q50 = np.sqrt(np.quantile(small, (0.02, 0.05, 0.5)))
-    return readings + [float(q02), float(q05 / q50) if q50 > 0 else 0.0]
+    return readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0
 
 
 _MAX_NEIGHBOURS = 256
@@ -213,7 +219,7 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
     unit = unit_sphere(arr).apply(arr).astype(np.float32)
-    raw_full, raw_half, small_q02, spread = _raw_noise_estimate(
+    (raw_full, raw_half), small_q02, spread = _raw_noise_estimate(
         unit, (float(radius), 0.5 * float(radius)), float(quantile), int(num_queries),
         int(seed), num_threads)
     full, half = _calibrated(raw_full), _calibrated(raw_half) / _HALF_RATIO

@@ -473,8 +473,17 @@ def auto_bound(relative_noise: float) -> float:
     cap = auto_cap(relative_noise)
     if not 0 < relative_noise < QUADRIC_BELOW:
         return cap
-    weight = QUADRIC_SHARE if cap >= 1 else QUADRIC_SHARE_CLEANEST
-    return (1.0 - weight) * cap + weight * max(cap, QUADRIC_MIN_CAP)
+    weight, stds = _quadric_half(relative_noise)
+    return (1.0 - weight) * cap + weight * stds
+
+
+def _quadric_half(relative_noise: float) -> tuple[float, float]:
+    """The quadric half's share of the output and its cap in noise stds (before the
+    structure share) at a noise std ``relative_noise``: ``QUADRIC_SHARE``, or
+    ``QUADRIC_SHARE_CLEANEST`` where :func:`auto_cap` is below 1; at least
+    ``QUADRIC_MIN_CAP`` stds."""
+    cap = auto_cap(relative_noise)
+    return (QUADRIC_SHARE if cap >= 1 else QUADRIC_SHARE_CLEANEST), max(cap, QUADRIC_MIN_CAP)
 
 
 def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
@@ -582,9 +591,8 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         moved = norm.restore(filtered)
         moved = moved if step_cap is None else cap_displacement(work, moved, step_cap)
         if quadrics:  # (the farthest move is then auto_bound(relative) stds)
-            stds = max(auto_cap(relative), QUADRIC_MIN_CAP)
+            weight, stds = _quadric_half(relative)
             smoothed = cap_displacement(work, norm.restore(fitted), stds * sigma * share)
-            weight = QUADRIC_SHARE if auto_cap(relative) >= 1 else QUADRIC_SHARE_CLEANEST
             moved = (1.0 - weight) * moved + weight * smoothed
         work = moved
 

@@ -82,7 +82,7 @@ pub fn quadric_variances(
             .with_min_len(64)
             .for_each(|(q, o)| {
                 let (nb, dist) = (&idx[q * k..(q + 1) * k], &d2[q * k..(q + 1) * k]);
-                *o = quadric_variance(points, nb, dist, radius2, min_neighbours);
+                *o = fit_quadric(points, nb, dist, radius2, min_neighbours).variance;
             });
         Ok(out)
     })
@@ -108,16 +108,6 @@ fn check_fit_args(
         return invalid(format!("radius2 must be finite and >= 0, got {radius2}"));
     }
     Ok(())
-}
-
-fn quadric_variance(
-    points: &[[f32; 3]],
-    idx: &[i64],
-    d2: &[f32],
-    radius2: f32,
-    min_neighbours: usize,
-) -> f64 {
-    fit_quadric(points, idx, d2, radius2, min_neighbours).variance
 }
 
 /// Projections onto fitted quadrics, the classical half of `denoise`'s low-noise policy:

@@ -154,6 +154,24 @@ fn project_on_normals<'py>(
     matrix(py, out.into_iter().flatten().collect(), n, 3)
 }
 
+/// The `(Q, k)` neighbour arrays of the quadric fits as flat slices and `k`: one shape for
+/// both, and `queries` rows when there are query points.
+fn neighbour_arrays<'a>(
+    idx: &'a PyReadonlyArray2<'_, i64>,
+    d2: &'a PyReadonlyArray2<'_, f32>,
+    queries: Option<usize>,
+) -> PyResult<(&'a [i64], &'a [f32], usize)> {
+    if idx.shape() != d2.shape() || queries.is_some_and(|q| idx.shape()[0] != q) {
+        let rows = queries.map_or(String::new(), |q| format!(" with Q = {q} queries"));
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "idx {:?} and d2 {:?} must be (Q, k) arrays of the same shape{rows}",
+            idx.shape(),
+            d2.shape()
+        )));
+    }
+    Ok((flat("idx", idx)?, flat("d2", d2)?, idx.shape()[1]))
+}
+
 /// quadric_variances(points (N, 3) float32, idx (Q, k) int64, d2 (Q, k) float32, radius2,
 ///     min_neighbours, num_threads=-1) -> (Q,) float64: residual variances of quadric
 /// height fits in each query's ball (`ipfn_fast.noise.estimate_noise`'s measurement)
@@ -169,15 +187,7 @@ fn quadric_variances<'py>(
     num_threads: i64,
 ) -> PyResult<Bound<'py, numpy::PyArray1<f64>>> {
     let p = points3("points", &points)?;
-    if idx.shape() != d2.shape() {
-        return Err(pyo3::exceptions::PyValueError::new_err(format!(
-            "idx {:?} and d2 {:?} must have the same shape",
-            idx.shape(),
-            d2.shape()
-        )));
-    }
-    let k = idx.shape()[1];
-    let (i, d) = (flat("idx", &idx)?, flat("d2", &d2)?);
+    let (i, d, k) = neighbour_arrays(&idx, &d2, None)?;
     let out = py
         .detach(|| normals::quadric_variances(p, i, d, k, radius2, min_neighbours, num_threads))
         .map_err(to_py)?;
@@ -203,16 +213,7 @@ fn quadric_projections<'py>(
 ) -> PyResult<(Dist2<'py>, Bound<'py, numpy::PyArray1<f64>>)> {
     let p = points3("points", &points)?;
     let q = points3("queries", &queries)?;
-    if idx.shape() != d2.shape() || idx.shape()[0] != q.len() {
-        return Err(pyo3::exceptions::PyValueError::new_err(format!(
-            "idx {:?} and d2 {:?} must both be (Q, k) with Q = {} queries",
-            idx.shape(),
-            d2.shape(),
-            q.len()
-        )));
-    }
-    let k = idx.shape()[1];
-    let (i, d) = (flat("idx", &idx)?, flat("d2", &d2)?);
+    let (i, d, k) = neighbour_arrays(&idx, &d2, Some(q.len()))?;
     let (moved, var) = py
         .detach(|| {
             normals::quadric_projections(p, q, i, d, k, radius2, min_neighbours, num_threads)
