@@ -3,6 +3,7 @@
     python scripts/eval_guard.py                       # default policy vs v0.1, guard off
     python scripts/eval_guard.py --weights v01=default,v3=runs/v3/weights.safetensors
     python scripts/eval_guard.py --weights "" --caps "" --policy-lownoise v4=runs/v4_low/best.safetensors
+    python scripts/eval_guard.py --weights "" --caps "" --shapes train   # the 36 other meshes
 
 The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds) of the 6 evaluation meshes at
 10K points, Poisson-disk and scan-line samples, noise 0-2.5 %. ``auto`` is ``denoise``
@@ -59,6 +60,9 @@ def main() -> None:
                              "checkpoint (best.safetensors) is exported first")
     parser.add_argument("--meshes", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
+    parser.add_argument("--shapes", default=",".join(SHAPES),
+                        help="comma list of mesh names in --meshes (default: the 6 evaluation "
+                             "meshes); 'train' = every other mesh of the folder, 'all' = all")
     args = parser.parse_args()
     weights = dict(item.split("=", 1) for item in args.weights.split(",") if item.strip())
     caps = [float(c) for c in args.caps.split(",") if c.strip()]
@@ -67,7 +71,12 @@ def main() -> None:
     names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates)] + [
         f"{w}{suffix}" for w in weights
                                               for suffix in ("", *(f" cap {c:g}" for c in caps))]
-    meshes = sorted(p for p in args.meshes.iterdir() if p.stem in SHAPES)
+    files = sorted(p for p in args.meshes.iterdir()
+                   if p.suffix.lower() in (".obj", ".off", ".ply", ".stl"))
+    if args.shapes in ("train", "all"):
+        meshes = [p for p in files if args.shapes == "all" or p.stem not in SHAPES]
+    else:
+        meshes = [p for p in files if p.stem in args.shapes.split(",")]
     specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     jet = jet_method(12)
     rows: dict[tuple[str, str], list[float]] = {}

@@ -177,12 +177,12 @@ def test_mixed_clouds_read_the_noise_of_their_clean_part(stacked_sheets):
 
     clean = stacked_sheets
     unit = unit_sphere(clean).apply(clean).astype(np.float32)
-    (full, half), _, spread = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
+    (full, half), _, spread, _ = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
     # The balls of the 24-256-point fits read the sheets as noise of ~2-3 % ...
     assert _calibrated(full) > 0.02 and _calibrated(half) > 0.01 and spread < 0.3
-    # ... the estimate is the clean plane's (without the small fits: version 0.3's).
+    # ... the estimate is the clean plane's (without the structure tests: version 0.3's).
     assert estimate_noise(clean) < 1e-4
-    assert estimate_noise(clean, small_fits=False) > 0.02
+    assert estimate_noise(clean, structure_tests=False) > 0.02
     radius = _radius(clean)
     for level in (0.001, 0.002):
         noisy = clean + np.random.default_rng(1).normal(0, level * radius, clean.shape)
@@ -210,3 +210,43 @@ def test_local_quadrics_project_onto_the_surface_and_share_the_fits():
     np.testing.assert_array_equal(again, projected)
     with pytest.raises(ValueError, match="queries"):
         _core.quadric_projections(noisy, noisy[:10], idx, d2, np.float32(0.0), 12, 1)
+
+
+def test_thin_walls_read_their_noise_not_their_thickness():
+    """A plate whose two faces (0.016 apart, 1.1 % of its radius) share every ball of the
+    estimator: without the kurtosis test it read 0.57 % when clean and 0.62 % at 0.25 %
+    noise; with it, about the noise. A single face with the same noise reads the same as
+    before (its residuals are Gaussian: no correction)."""
+    from ipfn_fast import noise
+
+    rng = np.random.default_rng(3)
+    n = 10000
+    xy = rng.uniform(-1, 1, (n, 2))
+    plate = np.c_[xy, np.where(rng.random(n) < 0.5, -0.008, 0.008)]
+    plane = np.c_[xy, np.zeros(n)]
+    radius = _radius(plate)
+    assert estimate_noise(plate) < 0.002
+    for level in (0.001, 0.0025):
+        offsets = rng.normal(0, level * radius, (n, 3))
+        assert 0.8 * level < estimate_noise(plate + offsets) < 1.6 * level + 0.0005, level
+        assert 0.8 * level < estimate_noise(plane + offsets) < 1.2 * level, level
+    offsets = rng.normal(0, 0.005 * radius, (n, 3))
+    (_, _), _, _, kurtosis = noise._raw_noise_estimate(
+        (plane + offsets).astype(np.float32), (0.1, 0.05), 0.25, 1000, 0, 1)
+    assert kurtosis > noise._NOISE_KURTOSIS and noise._sheet_factor(kurtosis) == 1.0
+
+
+def test_sheet_factor_is_the_two_sheet_model_eased_to_one():
+    from ipfn_fast.noise import _NOISE_KURTOSIS, _SHEET_KURTOSIS, _sheet_factor
+
+    assert _sheet_factor(1.0) == 0.0 and _sheet_factor(0.5) == 0.0
+    assert _sheet_factor(3.0) == 1.0 and _sheet_factor(6.0) == 1.0
+    assert _sheet_factor(float("nan")) == 1.0
+    # K = 1 + 4 r - 2 r^2 at r = 0.25 (a quarter of the variance is noise): sqrt(r) = 0.5.
+    assert _sheet_factor(1.875) == pytest.approx(0.5)
+    ks = np.linspace(0.8, 3.2, 241)
+    values = np.array([_sheet_factor(k) for k in ks])
+    assert (np.diff(values) >= -1e-12).all()  # monotone
+    for k in (_SHEET_KURTOSIS, _NOISE_KURTOSIS):  # continuous: no jump at the thresholds
+        assert abs(_sheet_factor(k + 1e-9) - _sheet_factor(k - 1e-9)) < 1e-6
+    assert _sheet_factor(_NOISE_KURTOSIS) == 1.0 and _sheet_factor(_SHEET_KURTOSIS) < 0.7

@@ -78,8 +78,9 @@ def test_bfloat16_matches_float32_on_a_real_scan():
     """Parity on a real cloud: car6.pcd (PCL's depth-camera frame of a car, 10K points,
     bundled in tests/data). No ground truth, so the two precisions are compared with each
     other and with what the filter did: the bf16 output lies within a small fraction of the
-    float32 moves, and both leave the same residual noise (float32 0.298 %, bf16 0.301 % of
-    the radius, from 1.86 % in the input)."""
+    float32 moves, and both leave the same residual noise (version 0.3's reading, which
+    ``denoise`` takes of its outputs: float32 0.271 %, bf16 0.266 % of the radius, from
+    1.86 % in the input; the default estimate reads the input at 1.26 %)."""
     from pathlib import Path
 
     from ipfn_fast.geometry import unit_sphere
@@ -94,7 +95,7 @@ def test_bfloat16_matches_float32_on_a_real_scan():
     apart = np.linalg.norm(b16 - f32, axis=1)
     assert np.median(apart) < 0.3 * np.median(moved)  # measured 0.16
     assert chamfer_distance(b16, f32) < 0.1 * chamfer_distance(xyz, f32)  # measured 0.03
-    noise_in, noise32, noise16 = (estimate_noise(c) for c in (xyz, f32, b16))
+    noise_in, noise32, noise16 = (estimate_noise(c, structure_tests=False) for c in (xyz, f32, b16))
     assert noise32 < 0.5 * noise_in and abs(noise16 - noise32) < 0.05 * noise32
     assert unit_sphere(b16).scale == pytest.approx(unit_sphere(f32).scale, rel=1e-3)
 
@@ -185,7 +186,7 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     out = ipfn_fast.denoise(noisy)
     assert len(passes) == 2 and passes[0] is None
     once = ipfn_fast.denoise(noisy, niters=1)
-    residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES, small_fits=False)
+    residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES, structure_tests=False)
     assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
     assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
     # The second pass is denoise on the first pass's output, given that residual, without
@@ -202,14 +203,17 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
         ipfn_fast.denoise(noisy, **kwargs)
         assert len(passes) == 1, kwargs
     # The rule itself: a second pass only for residuals between the two thresholds (above,
-    # the reading is structure the estimator takes for noise).
+    # the reading is structure the estimator takes for noise) and below the input's reading
+    # (a residual that reads as much as the input is structure too).
     import ipfn_fast.noise as noise_module
 
-    for reading, expected in ((0.002, 1), (0.008, 2), (0.03, 1)):
-        monkeypatch.setattr(noise_module, "estimate_noise", lambda *a, r=reading, **k: r)
+    for reading_in, reading_out, expected in ((0.01, 0.002, 1), (0.01, 0.008, 2),
+                                              (0.01, 0.03, 1), (0.006, 0.008, 1)):
+        readings = iter([reading_in, reading_out])
+        monkeypatch.setattr(noise_module, "estimate_noise", lambda *a, r=readings, **k: next(r))
         passes.clear()
         ipfn_fast.denoise(light)
-        assert len(passes) == expected, reading
+        assert len(passes) == expected, (reading_in, reading_out)
     # An input that reads above the training noise (3 %) gets one pass, whatever its output
     # reads (structure read as noise, e.g. inner faces).
     readings = iter([0.035, 0.008])

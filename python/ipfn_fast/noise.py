@@ -101,13 +101,15 @@ def parse_noise_spec(spec: str) -> tuple[str, float]:
 
 def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
                         num_queries: int, seed: int,
-                        num_threads: int) -> tuple[list[float], float, float]:
+                        num_threads: int) -> tuple[list[float], float, float, float]:
     """Uncalibrated readings on unit-sphere points (one kNN query for all); see
     :func:`estimate_noise`.
 
     Returns:
-        ``(readings, small_q02, spread)``: one reading per radius; the 2 % quantile of the
-        12-point fits' residual std; their 5 % over 50 % quantile (0 when the median is 0).
+        ``(readings, small_q02, spread, kurtosis)``: one reading per radius; the 2 %
+        quantile of the 12-point fits' residual std; their 5 % over 50 % quantile (0 when
+        the median is 0); the median residual kurtosis of the first radius's balls at or
+        below its ``quantile`` (NaN when all of those fit exactly).
     """
     from ipfn_fast import _core, ops
 
@@ -119,17 +121,44 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
     # The quadric fits run in the Rust core, one query per task (float64, the algebra of
     # ipfn_fast._reference.quadric_variances_naive; 0.5 ms against 40-70 ms in numpy for
     # 1000 queries, which was most of denoise's pre/post time at 50K points).
-    var = [_core.quadric_variances(unit, idx, d2, np.float32(r * r), _MIN_NEIGHBOURS,
-                                   num_threads) for r in radii]
+    first, kurt = _core.quadric_moments(unit, idx, d2, np.float32(radii[0] ** 2),
+                                        _MIN_NEIGHBOURS, num_threads)
+    var = [first] + [_core.quadric_variances(unit, idx, d2, np.float32(r * r), _MIN_NEIGHBOURS,
+                                             num_threads) for r in radii[1:]]
     # A low quantile skips neighbourhoods on sharp edges and thin parts, where even a
     # clean surface leaves a quadric residual; flat and smooth regions dominate it.
     readings = [float(np.sqrt(np.quantile(v, quantile))) for v in var]
+    # The shape of the residuals in the balls that reading comes from (see _sheet_factor).
+    low = kurt[(first <= np.quantile(first, quantile)) & np.isfinite(kurt)]
+    kurtosis = float(np.median(low)) if low.size else float("nan")
     # The smallest fits (the 12 nearest points, radius 0): their spread tells noise, which
     # is everywhere, from structure, which is local (see _MIXED_RATIO).
     small = _core.quadric_variances(unit, idx, d2, np.float32(0.0), min(_SMALL_NEIGHBOURS, k),
                                     num_threads)
     q02, q05, q50 = np.sqrt(np.quantile(small, (0.02, 0.05, 0.5)))
-    return readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0
+    return readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0, kurtosis
+
+
+def _sheet_factor(kurtosis: float) -> float:
+    """The share of a residual std that is noise, from the residuals' kurtosis K.
+
+    Two sheets at +-a (a thin wall's faces closer than the sampling resolves) plus Gaussian
+    noise of variance s^2 have K = 1 + 4 r - 2 r^2 with r = s^2 / (a^2 + s^2), so
+    r = 1 - sqrt((3 - K) / 2) and the noise is sqrt(r) of the std. Noise alone gives K about
+    3 and any structure that looks like noise reads as noise; the model is taken below
+    ``_SHEET_KURTOSIS`` and eased to 1 (no correction) at ``_NOISE_KURTOSIS``, so that clouds
+    whose noise is platykurtic (uniform, quantised) are read somewhat low, never high.
+    """
+    if not np.isfinite(kurtosis) or kurtosis >= _NOISE_KURTOSIS:
+        return 1.0
+
+    def model(k: float) -> float:
+        return float(np.sqrt(max(0.0, 1.0 - np.sqrt(max(0.0, 3.0 - k) / 2.0))))
+
+    if kurtosis <= _SHEET_KURTOSIS:
+        return model(kurtosis)
+    t = (kurtosis - _SHEET_KURTOSIS) / (_NOISE_KURTOSIS - _SHEET_KURTOSIS)
+    return (1.0 - t) * model(_SHEET_KURTOSIS) + t
 
 
 _MAX_NEIGHBOURS = 256
@@ -147,6 +176,9 @@ _HALF_RATIO = 0.9
 _THIN_RATIO = 1.5
 #: ... and the largest half-radius reading taken for a thin-parts cloud.
 _THIN_MAX = 0.01
+#: ... eased to the full reading by this one (a step at 1 % made CAD parts with pockets read
+#: 0.9 % at 0.25 % noise and 2.8 % at 0.5 %, where their half-radius reading crossed 1 %).
+_THIN_EASED = 0.015
 #: Neighbours of the smallest fits (quadric: 6 unknowns, so 6 degrees of freedom left).
 _SMALL_NEIGHBOURS = 12
 #: Their 5 % over 50 % quantile of the residual std: with noise spread over the surface it
@@ -166,15 +198,27 @@ _SMALL_CAL = 0.44
 _SMALL_TRUSTED = 0.002
 
 
+#: Residual kurtosis of the lowest quarter of the full-radius balls. Gaussian noise on the
+#: training meshes' Poisson-disk and scan-line samples at 10K points, 0.25-2.5 %: medians
+#: 2.57-3.1; thin walls below the sampling's resolution (box, a 3 mm tray, a thin rod; read
+#: 0.6-1.4 % of the radius when clean): 1.05-1.5 clean, 1.3-2.1 at 0.25 %, 2.3-2.6 at 1 %.
+_SHEET_KURTOSIS = 2.2
+_NOISE_KURTOSIS = 2.5
+
+
 def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
                    num_queries: int = 1000, seed: int = 0, num_threads: int = -1,
-                   small_fits: bool = True) -> float:
+                   structure_tests: bool = True) -> float:
     """Estimates the noise level of a cloud of samples of a surface.
 
     For ``num_queries`` random points, fits a quadric height field over the local tangent
     plane (PCA of the neighbours within ``radius``, at least 24 and at most 256 of them) and
     measures the residual variance; the ``quantile`` of these variances, calibrated so that
-    isotropic Gaussian noise of std ``s`` reads about ``s``, is returned. The same is done
+    isotropic Gaussian noise of std ``s`` reads about ``s``, is returned. Where the residuals
+    of those balls are far flatter than Gaussian (kurtosis below 2.5; two sheets in one
+    ball give about 1), the balls hold a thin wall's two faces, and only the share of the
+    variance that a two-sheet model leaves to noise is read (:func:`_sheet_factor`; a
+    thin-walled box at 0.25 % noise: 1.41 % -> 0.35 %). The same is done
     in balls of half the radius; where the full radius reads more than 1.5x as much, its
     balls hold thin parts (two faces of a board) rather than noise and the half-radius
     reading is returned (when it is below 1 %). Last, quadrics are fitted to each query's
@@ -192,9 +236,12 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         num_queries: points sampled for the estimate.
         seed: which points are sampled.
         num_threads: threads of the kNN query (-1 = all).
-        small_fits: also read the 12-point fits (mixed clouds, the lowest levels). False
-            gives version 0.3's estimate: ``denoise``'s second-pass test reads its
-            filtered output with it, as its thresholds were chosen with it.
+        structure_tests: the tests that tell structure from noise: the residuals'
+            kurtosis (thin walls, version 0.5), the easing of the half-radius reading
+            (version 0.5) and the 12-point fits (mixed clouds, the lowest levels, version
+            0.4). False gives version 0.3's estimate: ``denoise``'s
+            second-pass test reads its filtered output with it, as its thresholds were
+            chosen with it (a filtered surface is smooth and its residuals are not noise's).
 
     Returns:
         Estimated noise std as a fraction of the unit-sphere radius (0.01 = 1 %).
@@ -219,16 +266,24 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
     unit = unit_sphere(arr).apply(arr).astype(np.float32)
-    (raw_full, raw_half), small_q02, spread = _raw_noise_estimate(
+    (raw_full, raw_half), small_q02, spread, kurtosis = _raw_noise_estimate(
         unit, (float(radius), 0.5 * float(radius)), float(quantile), int(num_queries),
         int(seed), num_threads)
-    full, half = _calibrated(raw_full), _calibrated(raw_half) / _HALF_RATIO
+    # Thin walls whose two faces share every ball read as noise; the residuals' shape tells
+    # them apart (two sheets: kurtosis near 1; noise: near 3) and leaves the noise's share.
+    full = _calibrated(raw_full * (_sheet_factor(kurtosis) if structure_tests else 1.0))
+    half = _calibrated(raw_half) / _HALF_RATIO
     # Thin parts (a board's two faces, a chair's slats) and fine detail fill the ball of
     # `radius` with more than one surface and read as noise; half the radius sees one. On
     # a smooth surface both read alike (within about 10 %), so only a large disagreement
     # switches to the smaller ball (chair_model at noise 0: 2.26 % -> 0.05 %). Above 1 % the
-    # half-radius fit starts to follow the noise itself and reads low: keep the full one.
-    estimate = half if half * _THIN_RATIO < full and half < _THIN_MAX else full
+    # half-radius fit starts to follow the noise itself and reads low: keep the full one
+    # (eased from 1 to 1.5 %; version 0.3 stepped at 1 %).
+    estimate = full
+    if half * _THIN_RATIO < full:
+        eased = _THIN_EASED if structure_tests else _THIN_MAX * (1 + 1e-12)
+        ease = min(1.0, max(0.0, (half - _THIN_MAX) / (eased - _THIN_MAX)))
+        estimate = half + ease * (full - half)
     # Mixed clouds (most balls structure, some clean): the cleanest balls bound the noise.
     # Seen on 14 of the 34 training meshes when clean (1002_tray_bottom's scan, fixed_top,
     # octagonal_pocket: 0.26-0.83 % -> 0.00 %) and on two CAD parts at 0.1 % noise (0.41
@@ -237,7 +292,7 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     # balls, whose curvature and edges add to the residual (m355 at 0.1 %: 0.18 -> 0.13 %),
     # and a cap of half the noise is then set by the noise, not by the shape.
     small = small_q02 / _SMALL_CAL
-    if small_fits and (spread < _MIXED_RATIO or small < _SMALL_TRUSTED):
+    if structure_tests and (spread < _MIXED_RATIO or small < _SMALL_TRUSTED):
         estimate = min(estimate, small)
     return estimate
 

@@ -112,6 +112,12 @@ AUTO_REPEAT_BELOW = 0.016
 #: learnt, or structure read as noise (cycloidal's inner faces read 3.4 % at 1 % noise, and a
 #: second pass on its output measured +31 % CD on the evaluation meshes).
 AUTO_REPEAT_INPUT_BELOW = 0.03
+#: ... and only where the residual reads below this share of the level the first pass used:
+#: a filter leaves less noise than it was given, so a residual that reads as much is
+#: structure (a thin-walled box at 0.25 % noise, told its true noise: 1.4 % after one pass,
+#: and a second pass made its CD 6.7x the input's). Where a second pass helped on the
+#: validation meshes the residual read 0.28-0.71x the input's estimate.
+AUTO_REPEAT_SHARE = 1.0
 #: Queries of the residual's noise estimate: a quarter of the default (50 against 147 ms at
 #: 50K points; on the 1 % benchmark torus the reading moved from 0.97 % to 0.96 %), so that
 #: the check costs under 1 % of a pass.
@@ -636,8 +642,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             between ``AUTO_REPEAT_ABOVE`` and ``AUTO_REPEAT_BELOW`` (0.4-1.6 % of the
             radius) the whole policy runs again on the output, deciding anew from that
             residual (``AUTO_MAX_PASSES`` = 2), provided the input read below
-            ``AUTO_REPEAT_INPUT_BELOW`` (3 %, the top of the training noise); otherwise
-            one pass. Measured on the validation meshes (README "External
+            ``AUTO_REPEAT_INPUT_BELOW`` (3 %, the top of the training noise) and the
+            residual reads below the input's level (``AUTO_REPEAT_SHARE``: more is
+            structure, not noise left over); otherwise one pass. Measured on the validation meshes (README "External
             iterations"): clean or lightly noisy outputs stop after one pass, 2-2.5 %
             noise at 30K-50K points gets 30-45 % lower CD from the second.
         stitching: False = the paper's ablation: filter all patches, then FPS-downsample the
@@ -786,11 +793,12 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             if not (policy and stitching and level < AUTO_REPEAT_INPUT_BELOW):
                 break
             # The residual in input units, and relative to the scale the network sees.
-            # (A filtered output is smooth: the 12-point fits would read it as clean.)
+            # (A filtered output is smooth: the structure tests would read it as clean.)
             residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
-                                       small_fits=False) * unit_sphere(work).scale)
+                                       structure_tests=False) * unit_sphere(work).scale)
             norm = normalization or network_normalization(work, num_threads=num_threads)
-            if not AUTO_REPEAT_ABOVE < residual / norm.scale < AUTO_REPEAT_BELOW:
+            if not (AUTO_REPEAT_ABOVE < residual / norm.scale < AUTO_REPEAT_BELOW
+                    and residual / norm.scale < AUTO_REPEAT_SHARE * level):
                 break
             # The pass sees the output at the scale just measured (computed once).
             work, level = run(work, noise=residual, niters=1, normalization=norm,

@@ -88,6 +88,35 @@ pub fn quadric_variances(
     })
 }
 
+/// [`quadric_variances`] and, per query, the kurtosis `m4 / m2^2` of the same fit's
+/// residuals (`m_j` = mean of `residual^j`; NaN where every residual is 0): noise spread over
+/// a surface gives about 3 (Gaussian), two sheets closer than the ball's radius (the faces
+/// of a thin wall) about 1. `ipfn_fast.noise.estimate_noise` uses it to tell the two apart.
+/// Returns `((Q,) variances, (Q,) kurtoses)`.
+pub fn quadric_moments(
+    points: &[[f32; 3]],
+    idx: &[i64],
+    d2: &[f32],
+    k: usize,
+    radius2: f32,
+    min_neighbours: usize,
+    num_threads: i64,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    check_fit_args(points, idx, d2, k, radius2)?;
+    with_threads(num_threads, || {
+        let mut out = vec![(0f64, 0f64); idx.len() / k];
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(64)
+            .for_each(|(q, o)| {
+                let (nb, dist) = (&idx[q * k..(q + 1) * k], &d2[q * k..(q + 1) * k]);
+                let fit = fit_quadric(points, nb, dist, radius2, min_neighbours);
+                *o = (fit.variance, fit.kurtosis);
+            });
+        Ok(out.into_iter().unzip())
+    })
+}
+
 /// The neighbour arrays of the quadric fits: `(Q, k)` each, indices into `points`.
 fn check_fit_args(
     points: &[[f32; 3]],
@@ -162,6 +191,8 @@ struct QuadricFit {
     tv: Vector3<f64>,
     coef: Vector6<f64>,
     variance: f64,
+    /// `m4 / m2^2` of the residuals (NaN where they are all 0).
+    kurtosis: f64,
 }
 
 impl QuadricFit {
@@ -220,14 +251,23 @@ fn fit_quadric(
         .map(|c| c.solve(&rhs))
         .or_else(|| gram.lu().solve(&rhs))
         .unwrap_or_else(Vector6::zeros);
-    let resid: f64 = rows.iter().map(|(d, h)| (h - d.dot(&coef)).powi(2)).sum();
+    let (m2, m4) = rows.iter().fold((0.0, 0.0), |(m2, m4), (d, h)| {
+        let r2 = (h - d.dot(&coef)).powi(2);
+        (m2 + r2, m4 + r2 * r2)
+    });
+    let kurtosis = if m2 > 0.0 {
+        m4 * count / (m2 * m2)
+    } else {
+        f64::NAN
+    };
     QuadricFit {
         mean,
         normal,
         tu,
         tv,
         coef,
-        variance: resid / (count - 6.0).max(1.0),
+        variance: m2 / (count - 6.0).max(1.0),
+        kurtosis,
     }
 }
 
@@ -323,6 +363,63 @@ mod tests {
         }
         assert!(quadric_projections(&grid, &lifted[..3], &idx, &d2, k, 0.0, k, 1).is_err());
         assert!(quadric_projections(&grid, &lifted, &idx[1..], &d2, k, 0.0, k, 1).is_err());
+    }
+
+    #[test]
+    fn residual_kurtosis_tells_two_sheets_from_noise() {
+        // A 40 x 40 grid (spacing 0.025) lifted by Gaussian noise of std 0.005 (Box-Muller on
+        // a seeded RNG), or alternately by +-0.005 (two sheets): same residual variance,
+        // kurtosis about 3 against about 1; each query's 64 nearest points.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let grid = |i: usize| [(i % 40) as f32 * 0.025, (i / 40) as f32 * 0.025];
+        let noisy: Vec<[f32; 3]> = (0..1600)
+            .map(|i| {
+                let (u1, u2): (f64, f64) = (rng.gen_range(1e-12..1.0), rng.gen());
+                let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                let [x, y] = grid(i);
+                [x, y, (0.005 * z) as f32]
+            })
+            .collect();
+        let sheets: Vec<[f32; 3]> = (0..1600)
+            .map(|i| {
+                let [x, y] = grid(i);
+                [x, y, if (i + i / 40) % 2 == 0 { 0.005 } else { -0.005 }]
+            })
+            .collect();
+        let k = 64;
+        let median = |points: &[[f32; 3]]| {
+            let tree = KdTree::new(points);
+            let mut scratch = Scratch::default();
+            let queries: Vec<usize> = (0..1600).step_by(37).collect();
+            let (mut idx, mut d2) = (vec![0i64; queries.len() * k], vec![0f32; queries.len() * k]);
+            for (q, &p) in queries.iter().enumerate() {
+                let (i, d) = (&mut idx[q * k..(q + 1) * k], &mut d2[q * k..(q + 1) * k]);
+                tree.knn_into(&points[p], k, &mut scratch, i, d);
+            }
+            let (var, mut kurt) = quadric_moments(points, &idx, &d2, k, 0.0, k, 2).unwrap();
+            assert_eq!(
+                var,
+                quadric_variances(points, &idx, &d2, k, 0.0, k, 1).unwrap()
+            );
+            kurt.sort_by(f64::total_cmp);
+            (
+                var.iter().sum::<f64>() / var.len() as f64,
+                kurt[kurt.len() / 2],
+            )
+        };
+        let (noise_var, noise_kurt) = median(&noisy);
+        let (sheet_var, sheet_kurt) = median(&sheets);
+        assert!((2.4..3.6).contains(&noise_kurt), "{noise_kurt}");
+        assert!(sheet_kurt < 1.3, "{sheet_kurt}");
+        for v in [noise_var, sheet_var] {
+            assert!((1.5e-5..3.5e-5).contains(&v), "{v}");
+        }
+        // Exact fits have no residual shape.
+        let flat: Vec<[f32; 3]> = (0..1600).map(|i| [grid(i)[0], grid(i)[1], 0.0]).collect();
+        let (idx, d2): (Vec<i64>, Vec<f32>) = ((0..k as i64).collect(), vec![0.0; k]);
+        let (_, kurt) = quadric_moments(&flat, &idx, &d2, k, 0.0, k, 1).unwrap();
+        assert!(kurt[0].is_nan());
     }
 
     #[test]

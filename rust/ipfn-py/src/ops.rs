@@ -14,6 +14,7 @@ type Idx2<'py> = Bound<'py, PyArray2<i64>>;
 type Dist2<'py> = Bound<'py, PyArray2<f32>>;
 type Idx1<'py> = Bound<'py, PyArray1<i64>>;
 type Dist1<'py> = Bound<'py, PyArray1<f32>>;
+type F64s<'py> = Bound<'py, PyArray1<f64>>;
 
 fn matrix<'py, T: numpy::Element>(
     py: Python<'py>,
@@ -194,6 +195,29 @@ fn quadric_variances<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// quadric_moments(points (N, 3) float32, idx (Q, k) int64, d2 (Q, k) float32, radius2,
+///     min_neighbours, num_threads=-1) -> ((Q,) float64, (Q,) float64): the variances of
+/// `quadric_variances` and the kurtosis m4 / m2^2 of the same fits' residuals (NaN where
+/// they are all 0; about 3 for Gaussian noise, about 1 for two sheets in one ball)
+#[pyfunction]
+#[pyo3(signature = (points, idx, d2, radius2, min_neighbours, num_threads=-1))]
+fn quadric_moments<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'_, f32>,
+    idx: PyReadonlyArray2<'_, i64>,
+    d2: PyReadonlyArray2<'_, f32>,
+    radius2: f32,
+    min_neighbours: usize,
+    num_threads: i64,
+) -> PyResult<(F64s<'py>, F64s<'py>)> {
+    let p = points3("points", &points)?;
+    let (i, d, k) = neighbour_arrays(&idx, &d2, None)?;
+    let (var, kurt) = py
+        .detach(|| normals::quadric_moments(p, i, d, k, radius2, min_neighbours, num_threads))
+        .map_err(to_py)?;
+    Ok((var.into_pyarray(py), kurt.into_pyarray(py)))
+}
+
 /// quadric_projections(points (N, 3) float32, queries (Q, 3) float32, idx (Q, k) int64,
 ///     d2 (Q, k) float32, radius2, min_neighbours, num_threads=-1)
 ///     -> ((Q, 3) float32, (Q,) float64): each query moved along the normal onto the quadric
@@ -304,6 +328,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
     m.add_function(wrap_pyfunction!(project_on_normals, m)?)?;
     m.add_function(wrap_pyfunction!(quadric_variances, m)?)?;
+    m.add_function(wrap_pyfunction!(quadric_moments, m)?)?;
     m.add_function(wrap_pyfunction!(quadric_projections, m)?)?;
     m.add_function(wrap_pyfunction!(batched_knn, m)?)?;
     Ok(())
