@@ -5,9 +5,11 @@
 
 The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds: Poisson-disk and scan-line
 samples, Gaussian noise of the given levels, default 0-2.5 %) of all 42 meshes; each line is
-one cloud's estimate in % of the unit-sphere radius, v0.4's (v0.5 with the two new tests
-switched off: the residuals' kurtosis, noise._sheet_factor, and the easing of the half-radius
-reading, noise._THIN_EASED) and v0.5's, marked CHANGED where they differ by more than 2 %.
+one cloud's estimate in % of the unit-sphere radius, v0.4's (v0.5 with its three new tests
+switched off: the residuals' kurtosis, noise._sheet_factor; the easing of the half-radius
+reading, noise._THIN_EASED; the 12-point fits where the noise is small against their size,
+noise._SMALL_SIZE_FULL/_EASED) and v0.5's, marked CHANGED where they differ by more than
+2 %, with the truth.
 """
 
 import sys
@@ -15,19 +17,23 @@ from pathlib import Path
 
 from ipfn_fast import noise
 from ipfn_fast.evaluate import evaluation_clouds
+from ipfn_fast.geometry import unit_sphere
 
 MESHES = Path(__file__).resolve().parents[2] / "shared/data/meshes"
 
 
 def v04_estimate(points) -> float:
-    """estimate_noise with v0.5's two tests switched off (module state restored after)."""
-    sheet, eased = noise._sheet_factor, noise._THIN_EASED
+    """estimate_noise with v0.5's three tests switched off (module state restored after)."""
+    saved = (noise._sheet_factor, noise._THIN_EASED, noise._SMALL_SIZE_FULL,
+             noise._SMALL_SIZE_EASED)
     noise._sheet_factor = lambda kurtosis: 1.0
     noise._THIN_EASED = noise._THIN_MAX * (1 + 1e-12)  # the step at _THIN_MAX
+    noise._SMALL_SIZE_FULL, noise._SMALL_SIZE_EASED = -1.0, -0.5  # never trusted by size
     try:
         return noise.estimate_noise(points)
     finally:
-        noise._sheet_factor, noise._THIN_EASED = sheet, eased
+        (noise._sheet_factor, noise._THIN_EASED, noise._SMALL_SIZE_FULL,
+         noise._SMALL_SIZE_EASED) = saved
 
 
 def main() -> None:
@@ -41,8 +47,9 @@ def main() -> None:
         new = noise.estimate_noise(c.noisy)
         old = v04_estimate(c.noisy)
         flag = "CHANGED" if abs(new - old) > 0.02 * max(old, 1e-9) else ""
+        truth = c.scale * c.radius / unit_sphere(c.noisy).scale
         print(f"{c.shape:18s} {c.sampling:8s} {c.scale * 100:.2f}% old {old * 100:.3f} "
-              f"new {new * 100:.3f} {flag}", flush=True)
+              f"new {new * 100:.3f} true {truth * 100:.3f} {flag}", flush=True)
 
 
 if __name__ == "__main__":

@@ -177,7 +177,8 @@ def test_mixed_clouds_read_the_noise_of_their_clean_part(stacked_sheets):
 
     clean = stacked_sheets
     unit = unit_sphere(clean).apply(clean).astype(np.float32)
-    (full, half), _, spread, _ = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
+    raw = _raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
+    (full, half), spread = raw.balls, raw.spread
     # The balls of the 24-256-point fits read the sheets as noise of ~2-3 % ...
     assert _calibrated(full) > 0.02 and _calibrated(half) > 0.01 and spread < 0.3
     # ... the estimate is the clean plane's (without the structure tests: version 0.3's).
@@ -231,8 +232,8 @@ def test_thin_walls_read_their_noise_not_their_thickness():
         assert 0.8 * level < estimate_noise(plate + offsets) < 1.6 * level + 0.0005, level
         assert 0.8 * level < estimate_noise(plane + offsets) < 1.2 * level, level
     offsets = rng.normal(0, 0.005 * radius, (n, 3))
-    (_, _), _, _, kurtosis = noise._raw_noise_estimate(
-        (plane + offsets).astype(np.float32), (0.1, 0.05), 0.25, 1000, 0, 1)
+    kurtosis = noise._raw_noise_estimate((plane + offsets).astype(np.float32), (0.1, 0.05),
+                                         0.25, 1000, 0, 1).kurtosis
     assert kurtosis > noise._NOISE_KURTOSIS and noise._sheet_factor(kurtosis) == 1.0
 
 
@@ -250,3 +251,24 @@ def test_sheet_factor_is_the_two_sheet_model_eased_to_one():
     for k in (_SHEET_KURTOSIS, _NOISE_KURTOSIS):  # continuous: no jump at the thresholds
         assert abs(_sheet_factor(k + 1e-9) - _sheet_factor(k - 1e-9)) < 1e-6
     assert _sheet_factor(_NOISE_KURTOSIS) == 1.0 and _sheet_factor(_SHEET_KURTOSIS) < 0.7
+
+
+def test_terraces_read_their_noise_where_the_small_fits_are_trusted(monkeypatch):
+    """A plate of terraces (steps of 0.02 every 0.1, 10K points): the balls of 24-256 points
+    straddle the steps and read them as noise (2.2x the truth at 0.25 %), the 12-point fits
+    mostly sit on one terrace; where the noise is small against those fits' size (below
+    0.2-0.3x the 12th neighbour's distance) the estimate takes their reading."""
+    from ipfn_fast import noise
+
+    rng = np.random.default_rng(5)
+    n = 10000
+    xy = rng.uniform(-1, 1, (n, 2))
+    terraces = np.c_[xy, 0.02 * (np.sin(2 * np.pi * xy[:, 0] / 0.2) > 0)]
+    radius = _radius(terraces)
+    for level in (0.0025, 0.005):
+        noisy = terraces + rng.normal(0, level * radius, (n, 3))
+        assert 0.8 * level < estimate_noise(noisy) < 1.25 * level, level
+        with monkeypatch.context() as m:  # the rule off: the balls' reading
+            m.setattr(noise, "_SMALL_SIZE_FULL", -1.0)
+            m.setattr(noise, "_SMALL_SIZE_EASED", -0.5)
+            assert estimate_noise(noisy) > 1.35 * level, level

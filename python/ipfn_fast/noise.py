@@ -7,6 +7,8 @@ is the paper's "1 %" noise whatever the cloud's units.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ipfn_fast.geometry import unit_sphere
@@ -99,18 +101,27 @@ def parse_noise_spec(spec: str) -> tuple[str, float]:
     return kind, scale
 
 
-def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
-                        num_queries: int, seed: int,
-                        num_threads: int) -> tuple[list[float], float, float, float]:
-    """Uncalibrated readings on unit-sphere points (one kNN query for all); see
-    :func:`estimate_noise`.
+class _Readings(NamedTuple):
+    """The uncalibrated readings of :func:`_raw_noise_estimate` (unit-sphere units)."""
 
-    Returns:
-        ``(readings, small_q02, spread, kurtosis)``: one reading per radius; the 2 %
-        quantile of the 12-point fits' residual std; their 5 % over 50 % quantile (0 when
-        the median is 0); the median residual kurtosis of the first radius's balls at or
-        below its ``quantile`` (NaN when all of those fit exactly).
-    """
+    #: One residual std per radius: the ``quantile`` of the balls' variances, square-rooted.
+    balls: list[float]
+    #: The 2 % quantile of the 12-point fits' residual std.
+    small_q02: float
+    #: Their 5 % over 50 % quantile (0 when the median is 0).
+    spread: float
+    #: The median residual kurtosis of the first radius's balls at or below its
+    #: ``quantile`` (NaN when all of those fit exactly).
+    kurtosis: float
+    #: The median distance from a query to its 12th nearest point (itself the first): the
+    #: size of the 12-point fits.
+    spacing: float
+
+
+def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
+                        num_queries: int, seed: int, num_threads: int) -> _Readings:
+    """Uncalibrated readings on unit-sphere points (one kNN query for all); see
+    :func:`estimate_noise`."""
     from ipfn_fast import _core, ops
 
     n = unit.shape[0]
@@ -136,7 +147,9 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
     small = _core.quadric_variances(unit, idx, d2, np.float32(0.0), min(_SMALL_NEIGHBOURS, k),
                                     num_threads)
     q02, q05, q50 = np.sqrt(np.quantile(small, (0.02, 0.05, 0.5)))
-    return readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0, kurtosis
+    spacing = float(np.median(np.sqrt(d2[:, min(_SMALL_NEIGHBOURS, k) - 1])))
+    return _Readings(readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0, kurtosis,
+                     spacing)
 
 
 def _sheet_factor(kurtosis: float) -> float:
@@ -196,6 +209,13 @@ _SMALL_CAL = 0.44
 #: smallest reading at 0.5 % noise was 0.24 % (at 1 %: 0.32 %), so no cloud with noise in
 #: the network's range is read below it, while at 0.1 % the reading's median is 0.102 %.
 _SMALL_TRUSTED = 0.002
+#: ... and wherever it is below this share of the 12-point fits' size (the median distance
+#: to the 12th neighbour), eased out by the next: the reading over the true std, on the
+#: training meshes' Poisson-disk and scan-line samples at 10K and 50K points, 0.25-2.5 %
+#: noise, was 0.79-1.2 up to a share of 0.25 (0.69 from 0.25 to 0.3; 0.2-0.8 above 0.3, where
+#: the fits follow the noise).
+_SMALL_SIZE_FULL = 0.2
+_SMALL_SIZE_EASED = 0.3
 
 
 #: Residual kurtosis of the lowest quarter of the full-radius balls. Gaussian noise on the
@@ -226,7 +246,9 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     median (noise on a surface gives about 0.55x), most balls hold unresolved structure
     (many parts, inner faces) and the rest are clean, and the estimate is capped at the
     cleanest balls' reading (their 2 % quantile, calibrated); that reading is also taken
-    when it is below 0.2 %, where it is the more accurate one. Cost: one kNN query of ``num_queries x 256`` plus small dense
+    when it is below 0.2 %, or below 0.2x the fits' size (the median distance to the 12th
+    neighbour; eased out by 0.3x), where it is the more accurate one: the 12-point fits then
+    read the noise within 0.8-1.2x and hold fewer pockets, facets and edges than the balls. Cost: one kNN query of ``num_queries x 256`` plus small dense
     algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes).
 
     Args:
@@ -239,7 +261,7 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         structure_tests: the tests that tell structure from noise: the residuals'
             kurtosis (thin walls, version 0.5), the easing of the half-radius reading
             (version 0.5) and the 12-point fits (mixed clouds, the lowest levels, version
-            0.4). False gives version 0.3's estimate: ``denoise``'s
+            0.4; noise small against their size, version 0.5). False gives version 0.3's estimate: ``denoise``'s
             second-pass test reads its filtered output with it, as its thresholds were
             chosen with it (a filtered surface is smooth and its residuals are not noise's).
 
@@ -266,9 +288,9 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
     unit = unit_sphere(arr).apply(arr).astype(np.float32)
-    (raw_full, raw_half), small_q02, spread, kurtosis = _raw_noise_estimate(
-        unit, (float(radius), 0.5 * float(radius)), float(quantile), int(num_queries),
-        int(seed), num_threads)
+    raw = _raw_noise_estimate(unit, (float(radius), 0.5 * float(radius)), float(quantile),
+                              int(num_queries), int(seed), num_threads)
+    (raw_full, raw_half), kurtosis = raw.balls, raw.kurtosis
     # Thin walls whose two faces share every ball read as noise; the residuals' shape tells
     # them apart (two sheets: kurtosis near 1; noise: near 3) and leaves the noise's share.
     full = _calibrated(raw_full * (_sheet_factor(kurtosis) if structure_tests else 1.0))
@@ -291,9 +313,19 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     # At the lowest levels the small fits read closer to the truth than the 24-256-point
     # balls, whose curvature and edges add to the residual (m355 at 0.1 %: 0.18 -> 0.13 %),
     # and a cap of half the noise is then set by the noise, not by the shape.
-    small = small_q02 / _SMALL_CAL
-    if structure_tests and (spread < _MIXED_RATIO or small < _SMALL_TRUSTED):
+    small = raw.small_q02 / _SMALL_CAL
+    if structure_tests and (raw.spread < _MIXED_RATIO or small < _SMALL_TRUSTED):
         estimate = min(estimate, small)
+    # Where the noise is small against the fits' size, the 12-point fits read it within
+    # 0.8-1.2x on every training cloud (they only follow it, and read low, from about 0.25x
+    # the 12th neighbour's distance on), while the balls of 24-256 points also read the
+    # pockets, facets and edges that they hold: a CAD part with pockets read 0.9 % at 0.25 %
+    # noise, its 12-point fits 0.28 %. There the cleaner reading wins, eased out over
+    # _SMALL_SIZE_FULL-_SMALL_SIZE_EASED.
+    if structure_tests and raw.spacing > 0:
+        trust = (_SMALL_SIZE_EASED - small / raw.spacing) / (_SMALL_SIZE_EASED - _SMALL_SIZE_FULL)
+        trust = min(1.0, max(0.0, trust))
+        estimate = trust * min(estimate, small) + (1.0 - trust) * estimate
     return estimate
 
 
