@@ -116,11 +116,12 @@ def test_estimate_noise_reads_gaussian_std(n, scale):
 
 @pytest.mark.parametrize("noise", [0.0, 0.005, 0.02])
 def test_rust_quadric_fits_match_the_numpy_formulation(noise):
-    """``_core.quadric_variances`` (what estimate_noise runs) against the numpy oracle, on
-    a torus with a sharp-edged box beside it (curved, flat and edge neighbourhoods), both
-    radii of the estimator, balls below and above the 24-neighbour floor."""
+    """``_core.quadric_variances`` and ``_core.quadric_moments`` (what estimate_noise runs)
+    against the numpy oracle, on a torus with a sharp-edged box beside it (curved, flat and
+    edge neighbourhoods), both radii of the estimator, balls below and above the
+    24-neighbour floor; the kurtoses where the fit leaves more than rounding."""
     from ipfn_fast import _core, ops
-    from ipfn_fast._reference import quadric_variances_naive
+    from ipfn_fast._reference import quadric_moments_naive, quadric_variances_naive
 
     rng = np.random.default_rng(7)
     box = rng.uniform(-0.3, 0.3, (3000, 3))
@@ -132,9 +133,16 @@ def test_rust_quadric_fits_match_the_numpy_formulation(noise):
     idx, d2 = ops.knn(unit, unit[queries], 256, num_threads=1)
     for radius in (0.1, 0.05, 0.01):
         want = quadric_variances_naive(unit[idx].astype(np.float64), d2, radius)
+        _, want_kurtosis = quadric_moments_naive(unit[idx].astype(np.float64), d2, radius)
         for threads in (1, 2):
             got = _core.quadric_variances(unit, idx, d2, np.float32(radius * radius), 24, threads)
             np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-14)
+            var, kurtosis = _core.quadric_moments(unit, idx, d2, np.float32(radius * radius), 24,
+                                                  threads)
+            np.testing.assert_array_equal(var, got)
+            fitted = want > 1e-10
+            assert fitted.sum() > 100
+            np.testing.assert_allclose(kurtosis[fitted], want_kurtosis[fitted], rtol=1e-4)
     with pytest.raises(ValueError, match="idx"):
         _core.quadric_variances(unit, idx + len(unit), d2, 0.01, 24)
     with pytest.raises(ValueError, match="same shape"):

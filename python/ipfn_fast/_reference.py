@@ -125,11 +125,13 @@ def project_on_normals(before: np.ndarray, after: np.ndarray, k: int) -> np.ndar
     return before + (step * normal).sum(axis=1, keepdims=True) * normal
 
 
-def quadric_variances_naive(nb: np.ndarray, d2: np.ndarray, radius: float,
-                            min_neighbours: int = 24) -> np.ndarray:
-    """``(Q,)`` residual variances of quadric fits to neighbourhoods ``nb (Q, k, 3)`` cut to
-    the ball of ``radius`` (squared distances ``d2 (Q, k)``, nearest first), never fewer than
-    ``min_neighbours``: the numpy formulation of ``_core.quadric_variances`` (float64)."""
+def quadric_moments_naive(nb: np.ndarray, d2: np.ndarray, radius: float,
+                          min_neighbours: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q,)`` residual variances and kurtoses of quadric fits to neighbourhoods
+    ``nb (Q, k, 3)`` cut to the ball of ``radius`` (squared distances ``d2 (Q, k)``, nearest
+    first), never fewer than ``min_neighbours``: the numpy formulation of
+    ``_core.quadric_moments`` (float64; kurtosis ``m4 / m2^2`` of the residuals, NaN where
+    they are all 0)."""
     # Neighbourhood = the ball of `radius`, but never fewer than min_neighbours points.
     inside = d2 <= radius * radius
     inside[:, :min_neighbours] = True
@@ -151,5 +153,15 @@ def quadric_variances_naive(nb: np.ndarray, d2: np.ndarray, radius: float,
     target = h * w
     gram = np.matmul(design.transpose(0, 2, 1), design) + 1e-12 * np.eye(6)
     coef = np.linalg.solve(gram, np.matmul(design.transpose(0, 2, 1), target[..., None]))
-    resid = target - np.matmul(design, coef)[..., 0]
-    return (resid ** 2).sum(axis=1) / np.maximum(count - 6.0, 1.0)
+    resid = (target - np.matmul(design, coef)[..., 0]) * w
+    m2, m4 = (resid ** 2).sum(axis=1), (resid ** 4).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kurtosis = np.where(m2 > 0, m4 * count / (m2 * m2), np.nan)
+    return m2 / np.maximum(count - 6.0, 1.0), kurtosis
+
+
+def quadric_variances_naive(nb: np.ndarray, d2: np.ndarray, radius: float,
+                            min_neighbours: int = 24) -> np.ndarray:
+    """The variances of :func:`quadric_moments_naive`: the numpy formulation of
+    ``_core.quadric_variances``."""
+    return quadric_moments_naive(nb, d2, radius, min_neighbours)[0]

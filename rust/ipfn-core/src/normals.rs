@@ -74,18 +74,7 @@ pub fn quadric_variances(
     min_neighbours: usize,
     num_threads: i64,
 ) -> Result<Vec<f64>> {
-    check_fit_args(points, idx, d2, k, radius2)?;
-    with_threads(num_threads, || {
-        let mut out = vec![0f64; idx.len() / k];
-        out.par_iter_mut()
-            .enumerate()
-            .with_min_len(64)
-            .for_each(|(q, o)| {
-                let (nb, dist) = (&idx[q * k..(q + 1) * k], &d2[q * k..(q + 1) * k]);
-                *o = fit_quadric(points, nb, dist, radius2, min_neighbours).variance;
-            });
-        Ok(out)
-    })
+    Ok(quadric_moments(points, idx, d2, k, radius2, min_neighbours, num_threads)?.0)
 }
 
 /// [`quadric_variances`] and, per query, the kurtosis `m4 / m2^2` of the same fit's
