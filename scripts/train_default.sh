@@ -18,6 +18,8 @@
 #     --sigma-range 0.005,0.03 --low-share 0 --clean-share 0 \
 #     --val-settings poisson:0.015,scanline:0.02 --seed 5
 # (v0.1 scores 0.510 on those settings and seed: scripts/val_score.py ... --seed 5).
+# v0.5: it flattened at that level by step 2050 and is closed; the committed checkpoint
+# is step 1020's (its log.csv goes on to 2050: a resume from it repeats those steps).
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

@@ -303,8 +303,10 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     # (eased from 1 to 1.5 %; version 0.3 stepped at 1 %).
     estimate = full
     if half * _THIN_RATIO < full:
-        eased = _THIN_EASED if structure_tests else _THIN_MAX * (1 + 1e-12)
-        ease = min(1.0, max(0.0, (half - _THIN_MAX) / (eased - _THIN_MAX)))
+        if structure_tests:
+            ease = min(1.0, max(0.0, (half - _THIN_MAX) / (_THIN_EASED - _THIN_MAX)))
+        else:
+            ease = 0.0 if half < _THIN_MAX else 1.0
         estimate = half + ease * (full - half)
     # Mixed clouds (most balls structure, some clean): the cleanest balls bound the noise.
     # Seen on 14 of the 34 training meshes when clean (1002_tray_bottom's scan, fixed_top,
