@@ -76,11 +76,11 @@ def main() -> None:
     if args.shapes in ("train", "all"):
         meshes = [p for p in files if args.shapes == "all" or p.stem not in SHAPES]
     else:
-        names = [n.strip() for n in args.shapes.split(",") if n.strip()]
-        missing = sorted(set(names) - {p.stem for p in files})
+        wanted = [n.strip() for n in args.shapes.split(",") if n.strip()]
+        missing = sorted(set(wanted) - {p.stem for p in files})
         if missing:
             parser.error(f"--shapes: no mesh named {', '.join(missing)} in {args.meshes}")
-        meshes = [p for p in files if p.stem in names]
+        meshes = [p for p in files if p.stem in wanted]
     specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     jet = jet_method(12)
     rows: dict[tuple[str, str], list[float]] = {}

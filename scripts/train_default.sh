@@ -20,6 +20,9 @@
 # (v0.1 scores 0.510 on those settings and seed: scripts/val_score.py ... --seed 5).
 # v0.5: it flattened at that level by step 2050 and is closed; the committed checkpoint
 # is step 1020's (its log.csv goes on to 2050: a resume from it repeats those steps).
+# v0.6: run v6_high (from v5_high's best, noise 1.5-3 %, lr 3e-5, --threads 1 --snapshot-every
+# 50; flags in docs/results/weights_experiments_v06.txt) got worse than its start over 600
+# steps and was stopped at step 610: its log is committed, no checkpoint.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

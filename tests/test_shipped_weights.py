@@ -190,9 +190,10 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
     assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
     # The second pass is denoise on the first pass's output, given that residual, without
-    # the quadric half (which only a first pass takes).
+    # the quadric half and the kurtosis share (which only a first pass takes).
     with monkeypatch.context() as m:
         m.setattr(pipeline, "QUADRIC_BELOW", 0.0)
+        m.setattr(pipeline, "STRUCTURE_KURTOSIS_BELOW", 0.0)
         np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
     passes.clear()
     light = add_noise(clean, "gaussian", 0.003, seed=8)
@@ -230,7 +231,8 @@ def test_default_does_no_harm_on_a_procedural_surface(surface, sampling):
     """The do-no-harm grid in small: the bumpy torus (not a training mesh), 5000 points,
     Poisson-disk and scan-line sampled. At noise 0 the default moves points by less than
     0.1 % of the unit-sphere radius on average; from 0.1 % to 2 % noise it lowers the CD
-    (at 0.1 %: 0.91x, measured; 1.002x before the policy's quadric half, version 0.3)."""
+    (at 0.1 %: 0.83x and 0.82x, measured in v0.6; 1.002x before the policy's quadric half,
+    version 0.3)."""
     from ipfn_fast.geometry import unit_sphere
     from ipfn_fast.sampling import sample_scanlines
 
@@ -262,6 +264,25 @@ def test_structure_weights_hold_unresolved_structure_in_place(stacked_sheets):
     assert np.all(structure_weights(unit[:11], 0.001) == 1)
     out = ipfn_fast.denoise(clean)
     assert np.linalg.norm(out - clean, axis=1).mean() < 0.001 * radius
+
+
+def test_kurtosis_weights_tell_two_sheets_from_noise():
+    """The low-noise share from the shape of the residuals: Gaussian noise on a plane keeps
+    its moves (kurtosis ~3), the two faces of a wall closer than the spacing do not
+    (kurtosis ~1); an exact plane (no residual) and too few points tell nothing."""
+    from ipfn_fast.pipeline import kurtosis_weights
+
+    rng = np.random.default_rng(0)
+    n = 3000  # spacing ~0.018 on the unit square
+    plane = np.c_[rng.uniform(0, 1, (n, 2)), rng.normal(0, 0.002, n)].astype(np.float32)
+    wall = np.c_[rng.uniform(0, 1, (n, 2)),
+                 0.01 * rng.integers(0, 2, n) + rng.normal(0, 0.001, n)].astype(np.float32)
+    exact = np.c_[rng.uniform(0, 1, (n, 2)), np.zeros(n)].astype(np.float32)
+    on_plane, on_wall = kurtosis_weights(plane), kurtosis_weights(wall)
+    assert on_plane.shape == (n,) and on_plane.min() >= 0 and on_plane.max() <= 1
+    assert np.median(on_plane) == 1 and on_plane.mean() > 0.9  # measured 0.96
+    assert np.median(on_wall) < 0.2 and on_wall.mean() < 0.45  # measured 0.13, 0.26
+    assert np.all(kurtosis_weights(exact) == 1) and np.all(kurtosis_weights(plane[:23]) == 1)
 
 
 def test_auto_cap_grows_with_the_noise_level():

@@ -75,7 +75,27 @@ STRUCTURE_FREEZE = 4.0
 #: do-no-harm grid, applying it up to 1.5 % rather than 0.75 % lowered Poisson-disk 0.5 %
 #: from 14.48 to 13.91 (the gear assembly 27.5 -> 24.0) and left 1 % as it was (33.64;
 #: scan lines 24.10 -> 24.08).
-#: There the output is this share of the local quadrics' capped moves (a jet smoothing of
+#: On the first pass of a low-noise cloud (below ``STRUCTURE_KURTOSIS_BELOW``, where the
+#: quadric half runs) the share also falls with the *shape* of the residuals of quadrics
+#: fitted to each point's ``STRUCTURE_KURTOSIS_K`` nearest points (:func:`kurtosis_weights`):
+#: Gaussian noise on a surface leaves a kurtosis m4 / m2^2 near 3 (one fit's median 2.5-2.8
+#: on smooth training meshes at 0.25-0.5 % noise), structure closer than the spacing near 1
+#: (the two faces of a 3 mm wall of a 355 mm tray, the facets of a rod, steps: medians
+#: 1.4-2.0, 43-89 % of the points below 1.8 at 0.25 % noise, against 2-13 % on smooth
+#: meshes). Full share from ``STRUCTURE_KURTOSIS_FULL``, none at ``STRUCTURE_KURTOSIS_FREEZE``
+#: and below, linear between. Chosen on 12 training and validation meshes at 10K points,
+#: 0-1 % noise, both samplings (README "Do no harm", v0.6; ``docs/results/kurtosis_share_v06.log``):
+#: the rod at 0.1 % 2.85x -> 1.00x its input's CD (at noise 0 it moved 0.17 % of the radius,
+#: now 0.000 %), the tray at 0.5 % 1.25x -> 1.01x, smooth meshes within 1.2 % (most
+#: within 0.3 %), the 6 evaluation meshes within 0.5 %; unsmoothed
+#: (one fit's kurtosis) cost smooth meshes 1-3 %, (2.0, 2.6) cost scan lines 1 % more for
+#: less harm. Up to 1.5 % (``AUTO_GUARD_BELOW``) it held back moves that help: the box at
+#: 1 % 1.06x -> 1.09x, scan lines 1.13x -> 1.18x.
+STRUCTURE_KURTOSIS_K = 24
+STRUCTURE_KURTOSIS_FULL = 2.4
+STRUCTURE_KURTOSIS_FREEZE = 1.8
+STRUCTURE_KURTOSIS_BELOW = AUTO_LOW_NOISE_BELOW
+#: On that first pass the output is this share of the local quadrics' capped moves (a jet smoothing of
 #: degree 2 over 12 neighbours, :func:`local_quadrics`) plus the rest of the network's:
 #: on 6 training and validation meshes at 10K points (Poisson-disk and scan lines, 0.1-1 %
 #: noise) the mean of the two beat each alone at 0.25-1 % (scan lines 0.5 %: 7.74 against
@@ -470,6 +490,38 @@ def structure_weights(unit: np.ndarray, relative_noise: float, num_threads: int 
     return np.clip((STRUCTURE_FREEZE - ratio) / (STRUCTURE_FREEZE - STRUCTURE_FULL), 0.0, 1.0)
 
 
+def kurtosis_weights(unit: np.ndarray, num_threads: int = -1) -> np.ndarray:
+    """Per-point share of the policy's cap from the shape of the local residuals, in [0, 1]:
+    the kurtosis m4 / m2^2 of the residuals of a quadric height fit over each point's
+    ``STRUCTURE_KURTOSIS_K`` (24) nearest points (Rust ``normals::quadric_moments``),
+    averaged over the same neighbours; 1 from
+    ``STRUCTURE_KURTOSIS_FULL`` (noise-like residuals) on, 0 at ``STRUCTURE_KURTOSIS_FREEZE``
+    and below (two sheets, facets or steps in the neighbourhood), linear between.
+
+    Args:
+        unit: ``(N, 3)`` float32 points (any unit: the kurtosis has none).
+
+    Returns:
+        ``(N,)`` float64 weights (all 1 for fewer than ``STRUCTURE_KURTOSIS_K`` points; 1 where
+        a fit leaves no residual at all: nothing to tell noise from structure).
+    """
+    from ipfn_fast import _core
+
+    n = unit.shape[0]
+    k = STRUCTURE_KURTOSIS_K
+    if n < k:
+        return np.ones(n)
+    idx, d2 = ops.knn(unit, unit, k, num_threads=num_threads)
+    _, kurtosis = _core.quadric_moments(unit, idx, d2, np.float32(0.0), k, ops._threads(num_threads))
+    kurtosis = np.where(np.isfinite(kurtosis), kurtosis, STRUCTURE_KURTOSIS_FULL)
+    # One fit's kurtosis over 24 residuals scatters widely under noise alone (10 % of the
+    # points of smooth meshes below 2); structure is as wide as a neighbourhood, so the
+    # mean over the same 24 neighbours keeps it and leaves noise near its mean.
+    kurtosis = kurtosis[idx].mean(axis=1)
+    return np.clip((kurtosis - STRUCTURE_KURTOSIS_FREEZE)
+                   / (STRUCTURE_KURTOSIS_FULL - STRUCTURE_KURTOSIS_FREEZE), 0.0, 1.0)
+
+
 def auto_bound(relative_noise: float) -> float:
     """The farthest a point moves under ``guard="auto"`` in one pass, in noise stds, for a
     noise std ``relative_noise`` below ``AUTO_GUARD_BELOW`` (fraction of the network's
@@ -571,8 +623,9 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         project = False
         max_move = None if guard is None or guard == "auto" else float(guard) * sigma
     # Where the policy projects, the cap is shared out per point by the residual of local
-    # quadrics (structure_weights); on the first pass of a low-noise cloud the output is
-    # also the mean of the network's and the quadrics' capped moves (QUADRIC_SHARE).
+    # quadrics (structure_weights); on the first pass of a low-noise cloud also by the
+    # shape of wider fits' residuals (kurtosis_weights), and the output is the mean of the
+    # network's and the quadrics' capped moves (QUADRIC_SHARE).
     structure = (policy and project and stitching and relative > 0
                  and work.shape[0] >= NORMAL_K_STRUCTURE)
     quadrics = structure and quadric_half and relative < QUADRIC_BELOW
@@ -587,6 +640,8 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
             fitted, residual = local_quadrics(unit, num_threads)
             share = structure_weights(unit, relative * first_norm.scale / norm.scale,
                                       residual=residual)[:, None]
+            if quadric_half and relative < STRUCTURE_KURTOSIS_BELOW:
+                share = share * kurtosis_weights(unit, num_threads)[:, None]
             step_cap = max_move * share
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
@@ -684,7 +739,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             is projected onto the output's local normal (:func:`project_on_normals`) and
             capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
             0.8 % and above), times each point's :func:`structure_weights` (no move where
-            a quadric over its 12 neighbours leaves 4 stds or more), and averaged with the
+            a quadric over its 12 neighbours leaves 4 stds or more) and, below
+            ``QUADRIC_BELOW``, its :func:`kurtosis_weights` (no move where a quadric over
+            its 24 neighbours leaves residuals of kurtosis 1.8 or less: two sheets or facets
+            rather than noise), and averaged with the
             move onto that quadric (:func:`local_quadrics`, ``QUADRIC_SHARE``, capped at
             no less than 1.5 stds times the same share);
             noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A
