@@ -95,8 +95,9 @@ STRUCTURE_KURTOSIS_K = 24
 STRUCTURE_KURTOSIS_FULL = 2.4
 STRUCTURE_KURTOSIS_FREEZE = 1.8
 STRUCTURE_KURTOSIS_BELOW = AUTO_LOW_NOISE_BELOW
-#: On that first pass the output is this share of the local quadrics' capped moves (a jet smoothing of
-#: degree 2 over 12 neighbours, :func:`local_quadrics`) plus the rest of the network's:
+#: On that first pass the output is this share of the local quadrics' capped moves (a jet
+#: smoothing of degree 2 over 12 neighbours, :func:`local_quadrics`) plus the rest of the
+#: network's:
 #: on 6 training and validation meshes at 10K points (Poisson-disk and scan lines, 0.1-1 %
 #: noise) the mean of the two beat each alone at 0.25-1 % (scan lines 0.5 %: 7.74 against
 #: 8.29 for the network and 8.17 for the quadrics; CGAL's jet, k = 12: 8.06); shares 0.35,
@@ -740,9 +741,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
             0.8 % and above), times each point's :func:`structure_weights` (no move where
             a quadric over its 12 neighbours leaves 4 stds or more) and, below
-            ``QUADRIC_BELOW``, its :func:`kurtosis_weights` (no move where a quadric over
-            its 24 neighbours leaves residuals of kurtosis 1.8 or less: two sheets or facets
-            rather than noise), and averaged with the
+            ``STRUCTURE_KURTOSIS_BELOW`` (0.75 %), its :func:`kurtosis_weights` (no move
+            where quadrics over 24 neighbours leave residuals of kurtosis 1.8 or less on
+            average: two sheets or facets rather than noise), and averaged with the
             move onto that quadric (:func:`local_quadrics`, ``QUADRIC_SHARE``, capped at
             no less than 1.5 stds times the same share);
             noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A
