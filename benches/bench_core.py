@@ -269,6 +269,26 @@ def run_jet(n: int, repeats: int) -> None:
            f"mean |ours - CGAL| {gap:.2e} (noise 2e-2)")
 
 
+def run_structure(n: int, repeats: int) -> None:
+    """W7: the low-noise policy's per-point structure tests on one cloud: the kNN (k = 24)
+    that both share, the 12-neighbour quadrics (``local_quadrics``) and the 24-neighbour
+    residual kurtosis (``kurtosis_weights``), as ``denoise`` runs them on the first pass of a
+    cloud below 0.75 % noise. No library computes the kurtosis share, so no peer; W6 has
+    the quadrics against CGAL."""
+    from ipfn_fast.pipeline import STRUCTURE_KURTOSIS_K, kurtosis_weights, local_quadrics
+
+    pts = surface_cloud(n)
+    k = STRUCTURE_KURTOSIS_K
+    nb = ipfn_fast.knn(pts, pts, k)
+    t_knn = timeit(lambda: ipfn_fast.knn(pts, pts, k), repeats)
+    t_quad = timeit(lambda: local_quadrics(pts, neighbours=nb), repeats)
+    t_kurt = timeit(lambda: kurtosis_weights(pts, neighbours=nb), repeats)
+    record("W7 structure tests", n, f"kNN k={k} (shared)", t_knn, None)
+    record("W7 structure tests", n, "local_quadrics (12 of the 24)", t_quad, None)
+    record("W7 structure tests", n, "kurtosis_weights", t_kurt, None)
+    record("W7 structure tests", n, "all three", t_knn + t_quad + t_kurt, None)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -277,7 +297,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=5, help="runs per timing (median)")
     ap.add_argument(
         "--only",
-        default="W1,W2,W3,W4,W5,W6",
+        default="W1,W2,W3,W4,W5,W6,W7",
         help="comma-separated workloads to run, e.g. --only W4 (default: all)",
     )
     args = ap.parse_args(argv)
@@ -290,6 +310,8 @@ def main(argv: list[str] | None = None) -> None:
         run_size(n, args.repeats, bw, only)
         if "W6" in only:
             run_jet(n, args.repeats)
+        if "W7" in only:
+            run_structure(n, args.repeats)
     if "W5" in only:
         run_nearest(args.repeats)
 

@@ -446,7 +446,9 @@ def auto_cap(relative_noise: float) -> float:
     return float(min(2.0, max(0.5, 0.5 + 0.5 * steps)))
 
 
-def local_quadrics(unit: np.ndarray, num_threads: int = -1) -> tuple[np.ndarray, np.ndarray]:
+def local_quadrics(unit: np.ndarray, num_threads: int = -1,
+                   neighbours: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Quadric height fits over every point's ``NORMAL_K_STRUCTURE`` (12) nearest points (PCA
     frame, least squares, in the Rust core): each point moved along the fit's normal onto
     its fit (a jet smoothing of degree 2, the classical half of the policy's output), and
@@ -454,6 +456,8 @@ def local_quadrics(unit: np.ndarray, num_threads: int = -1) -> tuple[np.ndarray,
 
     Args:
         unit: ``(N, 3)`` float32 points, N >= 12.
+        neighbours: ``ops.knn(unit, unit, k)`` for some k >= 12, if already computed (the
+            fits take its first 12 columns).
 
     Returns:
         ``(N, 3)`` float32 projected points and ``(N,)`` float64 residual stds, in the units
@@ -462,7 +466,8 @@ def local_quadrics(unit: np.ndarray, num_threads: int = -1) -> tuple[np.ndarray,
     from ipfn_fast import _core
 
     k = NORMAL_K_STRUCTURE
-    idx, d2 = ops.knn(unit, unit, k, num_threads=num_threads)
+    idx, d2 = neighbours if neighbours is not None else ops.knn(unit, unit, k,
+                                                                num_threads=num_threads)
     projected, variance = _core.quadric_projections(unit, unit, idx, d2, np.float32(0.0), k,
                                                     ops._threads(num_threads))
     return projected, np.sqrt(np.asarray(variance, dtype=np.float64))
@@ -491,7 +496,8 @@ def structure_weights(unit: np.ndarray, relative_noise: float, num_threads: int 
     return np.clip((STRUCTURE_FREEZE - ratio) / (STRUCTURE_FREEZE - STRUCTURE_FULL), 0.0, 1.0)
 
 
-def kurtosis_weights(unit: np.ndarray, num_threads: int = -1) -> np.ndarray:
+def kurtosis_weights(unit: np.ndarray, num_threads: int = -1,
+                     neighbours: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Per-point share of the policy's cap from the shape of the local residuals, in [0, 1]:
     the kurtosis m4 / m2^2 of the residuals of a quadric height fit over each point's
     ``STRUCTURE_KURTOSIS_K`` (24) nearest points (Rust ``normals::quadric_moments``),
@@ -501,6 +507,7 @@ def kurtosis_weights(unit: np.ndarray, num_threads: int = -1) -> np.ndarray:
 
     Args:
         unit: ``(N, 3)`` float32 points (any unit: the kurtosis has none).
+        neighbours: ``ops.knn(unit, unit, STRUCTURE_KURTOSIS_K)``, if already computed.
 
     Returns:
         ``(N,)`` float64 weights (all 1 for fewer than ``STRUCTURE_KURTOSIS_K`` points; 1 where
@@ -512,7 +519,8 @@ def kurtosis_weights(unit: np.ndarray, num_threads: int = -1) -> np.ndarray:
     k = STRUCTURE_KURTOSIS_K
     if n < k:
         return np.ones(n)
-    idx, d2 = ops.knn(unit, unit, k, num_threads=num_threads)
+    idx, d2 = neighbours if neighbours is not None else ops.knn(unit, unit, k,
+                                                                num_threads=num_threads)
     _, kurtosis = _core.quadric_moments(unit, idx, d2, np.float32(0.0), k, ops._threads(num_threads))
     kurtosis = np.where(np.isfinite(kurtosis), kurtosis, STRUCTURE_KURTOSIS_FULL)
     # One fit's kurtosis over 24 residuals scatters widely under noise alone (10 % of the
@@ -638,11 +646,17 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
             unit = norm.apply(work).astype(np.float32)
         step_cap = max_move
         if structure:
-            fitted, residual = local_quadrics(unit, num_threads)
+            # Where the kurtosis share applies, one kNN serves both fits (the quadrics take
+            # its nearest 12 of 24).
+            shape_test = (quadric_half and relative < STRUCTURE_KURTOSIS_BELOW
+                          and unit.shape[0] >= STRUCTURE_KURTOSIS_K)
+            neighbours = (ops.knn(unit, unit, STRUCTURE_KURTOSIS_K, num_threads=num_threads)
+                          if shape_test else None)
+            fitted, residual = local_quadrics(unit, num_threads, neighbours)
             share = structure_weights(unit, relative * first_norm.scale / norm.scale,
                                       residual=residual)[:, None]
-            if quadric_half and relative < STRUCTURE_KURTOSIS_BELOW:
-                share = share * kurtosis_weights(unit, num_threads)[:, None]
+            if shape_test:
+                share = share * kurtosis_weights(unit, num_threads, neighbours)[:, None]
             step_cap = max_move * share
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
