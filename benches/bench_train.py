@@ -1,19 +1,25 @@
-"""Training speed on the CPU: float32 against bfloat16 autocast, per preset, side by side.
+"""Training speed on the CPU: the Rust edge passes against PyTorch ops, in float32 and in
+bfloat16 autocast, per preset, side by side.
 
-    python benches/bench_train.py                         # lite and paper, ~5 minutes
-    python benches/bench_train.py --presets lite --steps 6
+    python benches/bench_train.py                         # lite and medium, ~5 minutes
+    python benches/bench_train.py --presets lite --steps 6 --k 16
 
 One optimiser step = a batch of 8 noisy 1000-point patches (the training default), forward
-through the T modules, the adaptive-target loss, backward, Adam. The two precisions run on
-the same data stream (procedural surfaces: no data files needed), interleaved step by step
-so that a shared machine's load hits both alike. Prints seconds per step (median),
-steps per hour, and the bf16 speed-up. bf16 only helps where the CPU has AMX or
-AVX512-BF16 (``ipfn_fast.train.bf16_supported``); elsewhere it emulates and is slower.
+through the T modules, the adaptive-target loss, backward, Adam. "PyTorch ops" runs the
+EdgeConv's edge MLP on the whole (B, N, k, C) edge tensor (``ipfn_fast.nn.layers.
+pytorch_edge_ops``: BatchNorm on every edge, then the max, as on a GPU); "Rust passes" is
+the default on the CPU (the first edge layer without storing the edge sums, the max before
+the second BatchNorm; ``rust/ipfn-core/src/edge_train.rs``). Every variant runs on the same
+data stream, interleaved step by step so that a shared machine's load hits all alike.
+Prints the median seconds per step, steps per hour and the speed-ups. bf16 only helps where
+the CPU has AMX or AVX512-BF16 (``ipfn_fast.train.bf16_supported``); elsewhere it emulates
+and is slower.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import tempfile
 import time
@@ -22,6 +28,7 @@ from pathlib import Path
 import torch
 import trimesh
 from ipfn_fast.nn import config_from_preset
+from ipfn_fast.nn.layers import pytorch_edge_ops
 from ipfn_fast.train import CloudBank, TrainConfig, Trainer, bf16_supported
 
 
@@ -36,8 +43,9 @@ def _bank(folder: Path) -> CloudBank:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", default="lite,paper")
-    parser.add_argument("--steps", type=int, default=8, help="timed steps per precision")
+    parser.add_argument("--presets", default="lite,medium")
+    parser.add_argument("--k", type=int, default=None, help="override every preset's k")
+    parser.add_argument("--steps", type=int, default=6, help="timed steps per variant")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default all)")
     args = parser.parse_args()
@@ -45,30 +53,47 @@ def main() -> int:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"bf16 native on this CPU: {bf16_supported(torch.device('cpu'))}")
+    variants = [(precision, ops) for precision in ("float32", "bfloat16")
+                for ops in ("pytorch", "rust")]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         bank = _bank(Path(tmp))
         for preset in args.presets.split(","):
+            overrides = {} if args.k is None else {"k": args.k}
+            model = config_from_preset(preset, **overrides)
             trainers = {}
-            for precision in ("float32", "bfloat16"):
+            for precision, ops in variants:
                 cfg = TrainConfig(batch_size=args.batch_size, lr=1e-4, precision=precision,
                                   val_every=10**9, checkpoint_every=10**9)
-                trainers[precision] = Trainer(config_from_preset(preset), cfg, bank,
-                                              Path(tmp) / f"{preset}_{precision}")
-                trainers[precision].train_step()  # warm-up: allocations, oneDNN kernels
-            times = {p: [] for p in trainers}
-            for _ in range(args.steps):
-                for precision, trainer in trainers.items():
+                torch.manual_seed(0)
+                trainers[precision, ops] = Trainer(model, cfg, bank,
+                                                   Path(tmp) / f"{preset}_{precision}_{ops}")
+            times = {v: [] for v in trainers}
+            for step in range(args.steps + 1):  # step 0 warms up: allocations, oneDNN kernels
+                for (precision, ops), trainer in trainers.items():
+                    context = pytorch_edge_ops() if ops == "pytorch" else contextlib.nullcontext()
                     start = time.perf_counter()
-                    trainer.train_step()
-                    times[precision].append(time.perf_counter() - start)
-            med = {p: statistics.median(t) for p, t in times.items()}
-            rows.append((preset, med["float32"], med["bfloat16"]))
-    print("\n| preset | float32 s/step | bf16 s/step | float32 steps/h | bf16 steps/h | bf16 speed-up |")
+                    with context:
+                        trainer.train_step()
+                    if step:
+                        times[precision, ops].append(time.perf_counter() - start)
+            med = {v: statistics.median(t) for v, t in times.items()}
+            k = model.k
+            for precision in ("float32", "bfloat16"):
+                rows.append((f"{preset} (k = {k})", precision, med[precision, "pytorch"],
+                             med[precision, "rust"]))
+            rows.append((f"{preset} (k = {k})", "bf16 / float32 speed-up",
+                         med["float32", "pytorch"] / med["bfloat16", "pytorch"],
+                         med["float32", "rust"] / med["bfloat16", "rust"]))
+    print("\n| preset | precision | PyTorch ops s/step | Rust passes s/step | speed-up | "
+          "steps/h (Rust passes) |")
     print("|---|---|---|---|---|---|")
-    for preset, f32, b16 in rows:
-        print(f"| {preset} | {f32:.2f} | {b16:.2f} | {3600 / f32:.0f} | {3600 / b16:.0f} | "
-              f"{f32 / b16:.2f}x |")
+    for preset, precision, torch_s, rust_s in rows:
+        if precision.endswith("speed-up"):
+            print(f"| {preset} | {precision} | {torch_s:.2f}x | {rust_s:.2f}x | | |")
+        else:
+            print(f"| {preset} | {precision} | {torch_s:.2f} | {rust_s:.2f} | "
+                  f"{torch_s / rust_s:.2f}x | {3600 / rust_s:.0f} |")
     return 0
 
 

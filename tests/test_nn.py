@@ -44,6 +44,19 @@ def real_patch(num_points: int = 1000, noise: float = 0.01, seed: int = 0) -> to
     return torch.tensor(noisy[order] - noisy[0], dtype=torch.float32)[None]
 
 
+def small_moves(model: IterativePFN, factor: float = 0.01) -> IterativePFN:
+    """Scale the last decoder Linear of every module so that a random network moves points
+    as little as a trained one (a percent of the patch): then a rounding difference of 1e-6
+    cannot flip the kNN graph of a later module, which a random network's moves of the
+    patch's size would do."""
+    with torch.no_grad():
+        for module in model.iteration_modules:
+            last = [m for m in module.decoder if isinstance(m, torch.nn.Linear)][-1]
+            last.weight.mul_(factor)
+            last.bias.mul_(factor)
+    return model
+
+
 # --- sizes and configuration -------------------------------------------------------------
 
 def test_paper_size_is_about_3_2_million():
@@ -159,6 +172,109 @@ def test_split_edge_linear_equals_concat_formula():
     conv = randomize_batch_norm(DynamicEdgeConv(6, 10, k=5)).double()
     x = torch.randn(3, 30, 6, dtype=torch.float64)
     torch.testing.assert_close(conv(x), conv.forward_reference(x), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_fast_edge_layers_equal_the_literal_edge_mlp(dtype, mode):
+    """``forward`` computes the first edge layer without storing the edge sums and takes
+    the edge max before the second BatchNorm (in float32 on the CPU through the Rust core's
+    passes, in float64 through PyTorch ops): the same outputs, gradients and running
+    statistics as the literal formula, channels of negative scale included."""
+    import copy
+
+    torch.manual_seed(0)
+    conv = randomize_batch_norm(DynamicEdgeConv(6, 10, k=5)).to(dtype)
+    with torch.no_grad():
+        conv.edge2_norm.weight[::2] *= -1  # decreasing channels take the min of z
+    x = torch.randn(3, 40, 6, dtype=dtype, requires_grad=True)
+    a, b = copy.deepcopy(conv), copy.deepcopy(conv)
+    getattr(a, mode)()
+    getattr(b, mode)()
+    ya, yb = a(x), b.forward_reference(x)
+    tol = 1e-10 if dtype == torch.float64 else 2e-5
+    torch.testing.assert_close(ya, yb, rtol=0, atol=tol * yb.abs().max().item())
+    ga = torch.autograd.grad(ya.pow(3).sum(), [x, *a.parameters()])
+    gb = torch.autograd.grad(yb.pow(3).sum(), [x, *b.parameters()])
+    for got, want in zip(ga, gb, strict=True):
+        # The Linear biases before a training-mode BatchNorm have a zero gradient: compare
+        # every gradient at the scale of the largest one.
+        torch.testing.assert_close(got, want, rtol=0, atol=tol * gb[0].abs().max().item())
+    for norm in ("edge1_norm", "edge2_norm"):
+        for name in ("running_mean", "running_var", "num_batches_tracked"):
+            torch.testing.assert_close(getattr(getattr(a, norm), name),
+                                       getattr(getattr(b, norm), name), rtol=0, atol=1e-6)
+        assert int(getattr(a, norm).num_batches_tracked) == (1 if mode == "train" else 0)
+
+
+def test_max_before_batch_norm_in_bf16_is_as_close_as_the_literal_head():
+    """Under bf16 autocast the fast head is as close to the float32 result as the literal
+    bf16 head: outputs within 20 %; gradients within 50 %, since bf16 values often tie
+    for the max, and the literal head splits the gradient among the tied edges where the
+    fast one gives it to the first (measured: 8.6 % against 6.4 % of the gradient's norm)."""
+    import copy
+
+    torch.manual_seed(1)
+    conv = randomize_batch_norm(DynamicEdgeConv(16, 32, k=8)).train()
+    x = torch.randn(2, 100, 16, requires_grad=True)
+    exact = conv.forward_reference(x)
+    grad_exact = torch.autograd.grad(exact.pow(3).sum(), [x])[0]
+    errors = []
+    for fast in (True, False):
+        model = copy.deepcopy(conv)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = model(x) if fast else model.forward_reference(x)
+        grad = torch.autograd.grad(y.float().pow(3).sum(), [x])[0]
+        errors.append(((y.float() - exact).norm() / exact.norm(),
+                       (grad - grad_exact).norm() / grad_exact.norm()))
+    (fast_y, fast_g), (lit_y, lit_g) = errors
+    assert fast_y < 1.2 * lit_y + 1e-4 and fast_g < 1.5 * lit_g + 1e-3
+    assert fast_y < 0.02 and fast_g < 0.15
+
+
+def test_training_step_with_rust_passes_matches_pytorch_ops():
+    """A whole network in training mode, float32: the Rust edge passes (the CPU default) and
+    the PyTorch ops of ``pytorch_edge_ops`` (the GPU path, and the bench's baseline) give
+    the same output, gradients and BatchNorm statistics."""
+    import copy
+
+    from ipfn_fast.nn.layers import pytorch_edge_ops
+
+    torch.manual_seed(2)
+    model = small_moves(IterativePFN(config_from_preset(
+        "lite", k=8, encoder_widths=(8, 16), embed_dim=32, decoder_widths=(16,)))).train()
+    x = torch.cat([real_patch(300, seed=3), real_patch(300, seed=4)])
+    a, b = copy.deepcopy(model), copy.deepcopy(model)
+    ya = a(x)
+    with pytorch_edge_ops():
+        yb = b(x)
+    torch.testing.assert_close(ya, yb, rtol=0, atol=1e-5)
+    ga = torch.autograd.grad((ya - x).pow(2).sum(), list(a.parameters()))
+    with pytorch_edge_ops():
+        gb = torch.autograd.grad((yb - x).pow(2).sum(), list(b.parameters()))
+    scale = max(g.abs().max().item() for g in gb)
+    for got, want in zip(ga, gb, strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-4 * scale)
+    for (name, ta), (_, tb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        torch.testing.assert_close(ta, tb, rtol=0, atol=1e-5, msg=name)
+
+
+def test_edge_max_kernels_name_their_bad_arguments():
+    from ipfn_fast import _core
+
+    z = np.zeros((40, 4), np.float32)
+    top, arg = np.zeros((10, 4), np.float32), np.zeros((10, 4), np.uint8)
+    with pytest.raises(ValueError, match="z must be"):
+        _core.edge_max_stats(z, 3, top, arg)
+    with pytest.raises(ValueError, match="arg must have C"):
+        _core.edge_max_stats(z, 4, top, np.zeros((10, 3), np.uint8))
+    grad = np.zeros_like(z)
+    with pytest.raises(ValueError, match="b must have C"):
+        _core.edge_max_backward(z, arg, np.zeros(4, np.float32), np.zeros(3, np.float32),
+                                top, 4, grad)
+    with pytest.raises(ValueError, match="both be float32"):
+        _core.edge_max_backward(z, arg, np.zeros(4, np.float32), np.zeros(4, np.float32),
+                                top, 4, grad.view(np.int16)[:, :4].copy())
 
 
 def test_fold_batch_norm_is_exact():
@@ -340,3 +456,49 @@ def test_training_gradients_flow_through_the_chain():
     outs = model(x, return_all=True)
     sum(o.square().sum() for o in outs).backward()
     assert model.iteration_modules[0].convs[0].edge1.weight.grad is not None
+
+
+def test_widening_keeps_the_function_in_training_and_eval_mode():
+    """Net2WiderNet: a wider network made from a narrower one computes the same moves
+    (copies scaled so that the feature-space kNN graphs stay the same), and its copies of
+    one channel get different gradients (else they would stay copies forever)."""
+    import copy
+
+    from ipfn_fast.nn.widen import can_widen, widen
+
+    torch.manual_seed(0)
+    narrow = small_moves(IterativePFN(config_from_preset(
+        "lite", k=8, encoder_widths=(8, 16), embed_dim=32, decoder_widths=(16,))))
+    narrow.train()  # a few steps of BatchNorm statistics, so eval mode is not the identity
+    for seed in range(3):
+        narrow(torch.cat([real_patch(200, seed=seed), real_patch(200, seed=seed + 10)]))
+    wide_config = config_from_preset("lite", k=8, encoder_widths=(8, 24), embed_dim=48,
+                                     decoder_widths=(24,))
+    assert can_widen(narrow.config, wide_config) is None
+    wide = widen(narrow, wide_config, seed=3)
+    assert wide.num_parameters() > 1.5 * narrow.num_parameters()
+    x = torch.cat([real_patch(200, seed=20), real_patch(200, seed=21)])
+    for mode in ("train", "eval"):
+        a, b = copy.deepcopy(narrow), copy.deepcopy(wide)
+        getattr(a, mode)()
+        getattr(b, mode)()
+        with torch.no_grad():
+            ya, yb = a(x), b(x)
+        move = (ya - x).norm(dim=-1).mean()
+        assert move > 1e-4, mode
+        assert (ya - yb).norm(dim=-1).max() < 1e-3 * move, mode  # float32 rounding
+    # Channels 16..23 of the second layer copy some of its channels 0..15: the rows of
+    # their incoming weights must get gradients different from the originals' rows.
+    b = copy.deepcopy(wide).train()
+    b(x).pow(2).sum().backward()
+    rows = b.iteration_modules[0].convs[1].node.linear.weight.grad  # (24, 8)
+    live = rows[rows.norm(dim=1) > 0]
+    assert len(live) >= 16
+    assert torch.cdist(live, live).fill_diagonal_(1.0).min() > 1e-6 * live.norm(dim=1).max()
+    bad = config_from_preset("lite", k=12, encoder_widths=(8, 24), embed_dim=48,
+                             decoder_widths=(24,))
+    assert "k" in can_widen(narrow.config, bad)
+    with pytest.raises(ValueError, match="cannot widen"):
+        widen(narrow, bad)
+    with pytest.raises(ValueError, match="cannot widen"):
+        widen(wide, narrow.config)

@@ -322,6 +322,19 @@ def test_init_from_weights_starts_a_new_run(tiny_mesh, tmp_path):
     other = _trainer(tiny_mesh, tmp_path / "other", model=config_from_preset("lite"))
     with pytest.raises(ValueError, match="architecture"):
         other.init_weights_from(tmp_path / "w.safetensors")
+    with pytest.raises(ValueError, match="k 8 != 16"):  # widening keeps k
+        other.init_weights_from(tmp_path / "w.safetensors", widen=True)
+    # --widen: a wider network starts from the narrower one's function.
+    wider = config_from_preset("lite", k=8, encoder_widths=(8, 12), embed_dim=24,
+                               decoder_widths=(12,))
+    grown = _trainer(tiny_mesh, tmp_path / "grown", model=wider)
+    grown.init_weights_from(tmp_path / "w.safetensors", widen=True)
+    assert grown.init_from.endswith("(widened)")
+    patches = grown.sampler.batch(0)[0]
+    source.model.eval()
+    grown.model.eval()
+    with torch.no_grad():
+        assert torch.allclose(grown.model(patches), source.model(patches), atol=1e-5)
 
 
 def test_set_lr_on_resume_is_used_and_saved(tiny_mesh, tmp_path):

@@ -7,10 +7,13 @@ torch_geometric dependency: the kNN graph is a ``(B, N, k)`` index tensor.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import Tensor, nn
 
-__all__ = ["DynamicEdgeConv", "LinearBnRelu", "gather_neighbours", "knn_graph"]
+__all__ = ["DynamicEdgeConv", "LinearBnRelu", "gather_neighbours", "gather_relu_batch_norm",
+           "knn_graph", "max_relu_batch_norm", "pytorch_edge_ops"]
 
 
 def knn_graph(features: Tensor, k: int) -> Tensor:
@@ -58,8 +61,13 @@ def gather_neighbours(values: Tensor, index: Tensor) -> Tensor:
     """
     batch, num_points, k = index.shape
     channels = values.shape[-1]
-    flat = index.reshape(batch, num_points * k, 1).expand(-1, -1, channels)
-    return values.gather(1, flat).reshape(batch, num_points, k, channels)
+    # Rows of the (B N, C) matrix: index_select copies whole rows and its backward adds
+    # whole rows, where gather with a (B, N k, C) expanded index would first materialise
+    # that index (8 bytes per value) and scatter value by value.
+    offsets = torch.arange(0, batch * values.shape[1], values.shape[1], device=index.device)
+    rows = (index + offsets.view(batch, 1, 1)).reshape(-1)
+    return values.reshape(-1, channels).index_select(0, rows).reshape(batch, num_points, k,
+                                                                       channels)
 
 
 class LinearBnRelu(nn.Module):
@@ -91,6 +99,248 @@ def batch_norm_last(norm: nn.BatchNorm1d, x: Tensor) -> Tensor:
     """BatchNorm1d over the last dimension of ``(..., C)``: statistics over all other dims."""
     shape = x.shape
     return norm(x.reshape(-1, shape[-1])).reshape(shape)
+
+
+def max_relu_batch_norm(linear: nn.Linear, norm: nn.BatchNorm1d, edges: Tensor) -> Tensor:
+    """``amax_k ReLU(BatchNorm(Linear(edges)))`` with the max taken before the BatchNorm.
+
+    Per channel ``ReLU(BatchNorm(z))`` is monotone in ``z``: increasing where the
+    BatchNorm's scale is >= 0, decreasing where it is < 0. So the max over the k edges of
+    the result is the result of the max (or the min) of ``z``, and the normalisation and
+    the ReLU run on ``(B, N, C)`` instead of ``(B, N, k, C)``. Channels with a negative
+    scale take the min as the max of ``-z``, by flipping the sign of their rows of the
+    Linear (no extra pass). In training mode the batch statistics are still those of all
+    edges (BatchNorm's own kernel, which also updates the running statistics), and the
+    backward pass over the edges is one fused pass (:class:`_MaxNormRelu`). Equal to the
+    literal formula up to float rounding, gradients included (where two edges tie for the
+    max the gradient may go to the other one). Measured on a ``lite`` training step in
+    ``docs/results/bench_train_v07.txt``.
+
+    Args:
+        linear: the edge Linear ``C' -> C``.
+        norm: its BatchNorm1d(C).
+        edges: ``(B, N, k, C')``.
+
+    Returns:
+        ``(B, N, C)``, in at least float32.
+    """
+    sign = torch.where(norm.weight.detach() >= 0, 1.0, -1.0).to(norm.weight.dtype)
+    flipped = nn.functional.linear(edges, linear.weight * sign[:, None],
+                                   None if linear.bias is None else linear.bias * sign)
+    wide = torch.promote_types(flipped.dtype, torch.float32)
+    if not norm.training:
+        top = flipped.amax(dim=2).to(wide)
+        scale = norm.weight.abs() * torch.rsqrt(norm.running_var + norm.eps)
+        return torch.relu((top - norm.running_mean * sign) * scale + norm.bias)
+    momentum = _momentum(norm)
+    # The running mean is of z, the kernel sees sign * z: flip it there and back.
+    running_mean = norm.running_mean * sign
+    out = _MaxNormRelu.apply(flipped, norm.weight.abs(), norm.bias, running_mean,
+                             norm.running_var, momentum, norm.eps)
+    with torch.no_grad():
+        norm.running_mean.copy_(running_mean * sign)
+    return out
+
+
+def _momentum(norm: nn.BatchNorm1d) -> float:
+    """Count one more batch of ``norm`` and return its running-average factor, as
+    ``nn.BatchNorm1d`` does in training mode (``momentum=None``: a cumulative average)."""
+    momentum = norm.momentum
+    if norm.num_batches_tracked is not None:
+        norm.num_batches_tracked.add_(1)
+        if momentum is None:
+            momentum = 1.0 / float(norm.num_batches_tracked)
+    return momentum
+
+
+def _batch_statistics(sums, squares, count: int, running_mean: Tensor, running_var: Tensor,
+                      momentum: float, eps: float, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Mean and 1/std of a batch from its float64 channel sums and sums of squares (as the
+    Rust passes give them); updates the running statistics as BatchNorm does (the running
+    variance is the unbiased one)."""
+    mean64 = torch.from_numpy(sums) / count
+    var64 = (torch.from_numpy(squares) / count - mean64 * mean64).clamp_min_(0.0)
+    running_mean.lerp_(mean64.to(running_mean.dtype), momentum)
+    running_var.lerp_((var64 * (count / max(count - 1, 1))).to(running_var.dtype), momentum)
+    return mean64.to(dtype), torch.rsqrt(var64 + eps).to(dtype)
+
+
+_RUST_EDGE_PASSES = [True]
+
+
+@contextlib.contextmanager
+def pytorch_edge_ops():
+    """Within this context :class:`DynamicEdgeConv` runs its edge MLP as PyTorch ops on the
+    whole ``(B, N, k, C)`` edge tensor (BatchNorm on every edge, then the max), as on a GPU:
+    the baseline of ``benches/bench_train.py`` and a cross-check of the Rust passes.
+    Process-wide (not thread-local): for benchmarks and tests."""
+    _RUST_EDGE_PASSES[0] = False
+    try:
+        yield
+    finally:
+        _RUST_EDGE_PASSES[0] = True
+
+
+def _rust_lanes(*tensors: Tensor) -> bool:
+    """Whether the Rust training passes take these tensors: CPU, all float32 or all bf16."""
+    dtype = tensors[0].dtype
+    return (_RUST_EDGE_PASSES[0] and dtype in (torch.float32, torch.bfloat16)
+            and all(t.device.type == "cpu" and t.dtype == dtype for t in tensors))
+
+
+def gather_relu_batch_norm(norm: nn.BatchNorm1d, per_center: Tensor, per_neighbour: Tensor,
+                           index: Tensor) -> Tensor:
+    """``ReLU(BatchNorm(c_i + n_m))`` on every edge: the first layer of the edge MLP.
+
+    In training mode on the CPU (float32 or bf16 rows) three passes of the Rust core
+    (:class:`_GatherNormRelu`) that never store the sums ``c_i + n_m``; otherwise the
+    PyTorch formula. The same batch and running statistics as ``nn.BatchNorm1d``.
+
+    Args:
+        norm: the layer's BatchNorm1d(C).
+        per_center: ``(B, N, C)`` ``c``; per_neighbour: ``(B, N, C)`` ``n``.
+        index: ``(B, N, k)`` neighbour indices local to each patch.
+
+    Returns:
+        ``(B, N, k, C)`` in the rows' dtype.
+    """
+    if norm.training and _rust_lanes(per_center, per_neighbour):
+        momentum = _momentum(norm)
+        return _GatherNormRelu.apply(per_center, per_neighbour, index, norm.weight, norm.bias,
+                                     norm.running_mean, norm.running_var, momentum, norm.eps)
+    edges = per_center.unsqueeze(2) + gather_neighbours(per_neighbour, index)
+    return torch.relu(batch_norm_last(norm, edges))
+
+
+class _GatherNormRelu(torch.autograd.Function):
+    """:func:`gather_relu_batch_norm` in training mode, by the Rust core.
+
+    Forward: the channel sums of the edges (``_core.edge_gather_stats``), then ``y``
+    (``_core.edge_gather_norm_relu``); backward: two passes over ``grad_y``
+    (``_core.edge_gather_backward``). The edge sums are computed in float32 (PyTorch's bf16
+    formula rounds them to bf16 first); ``y`` is stored in the rows' dtype.
+    """
+
+    @staticmethod
+    def forward(ctx, pc, pn, index, weight, bias, running_mean, running_var, momentum, eps):
+        from ipfn_fast import _core
+
+        batch, points, channels = pc.shape
+        k = index.shape[-1]
+        count = batch * points * k
+        threads = torch.get_num_threads()
+        with torch.no_grad(), torch.autocast(pc.device.type, enabled=False):
+            pc, pn = pc.contiguous(), pn.contiguous()
+            rows = index.reshape(batch * points, k).contiguous()
+            c16 = _int16_view(pc.view(-1, channels))
+            n16 = _int16_view(pn.view(-1, channels))
+            sums, squares = _core.edge_gather_stats(c16, n16, rows.numpy(), points, threads)
+            mean, invstd = _batch_statistics(sums, squares, count, running_mean, running_var,
+                                             momentum, eps, torch.float32)
+            scale = (weight.detach().float() * invstd).contiguous()
+            shift = (bias.detach().float() - mean * scale).contiguous()
+            y = torch.empty(count, channels, dtype=pc.dtype)
+            _core.edge_gather_norm_relu(c16, n16, rows.numpy(), points, scale.numpy(),
+                                        shift.numpy(), _int16_view(y), threads)
+        ctx.save_for_backward(pc, pn, rows, mean, invstd, weight, bias)
+        return y.view(batch, points, k, channels)
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        from ipfn_fast import _core
+
+        pc, pn, rows, mean, invstd, weight, bias = ctx.saved_tensors
+        batch, points, channels = pc.shape
+        grad_y = grad_y.to(pc.dtype).contiguous().view(-1, channels)
+        grad_pc = torch.empty(batch * points, channels, dtype=torch.float32)
+        grad_pn = torch.empty(batch * points, channels, dtype=torch.float32)
+        grad_w = torch.empty(channels, dtype=torch.float32)
+        grad_b = torch.empty(channels, dtype=torch.float32)
+        _core.edge_gather_backward(
+            _int16_view(pc.view(-1, channels)), _int16_view(pn.view(-1, channels)),
+            rows.numpy(), points, mean.numpy(), invstd.numpy(),
+            weight.detach().float().contiguous().numpy(),
+            bias.detach().float().contiguous().numpy(), _int16_view(grad_y),
+            grad_pc.numpy(), grad_pn.numpy(), grad_w.numpy(), grad_b.numpy(),
+            torch.get_num_threads())
+        return (grad_pc.view(batch, points, channels).to(pc.dtype),
+                grad_pn.view(batch, points, channels).to(pn.dtype), None,
+                grad_w.to(weight.dtype), grad_b.to(bias.dtype), None, None, None, None)
+
+
+def _int16_view(t: Tensor):
+    """numpy view of a CPU float32 tensor, or of a bf16 one as its int16 bit patterns."""
+    return (t.view(torch.int16) if t.dtype == torch.bfloat16 else t).numpy()
+
+
+class _MaxNormRelu(torch.autograd.Function):
+    """``ReLU(BatchNorm(amax_k z))`` with BatchNorm's batch statistics of all of ``z``.
+
+    Forward: the max over k with its argmax and the per-channel sums of ``z`` and ``z^2``;
+    the running statistics are updated in place. Backward: the gradient reaches every edge
+    through the mean and the variance, ``a + b z`` per channel, and the max edge directly.
+    On the CPU (float32 or bf16 ``z``) each is one pass of the Rust core over the edges
+    (``_core.edge_max_stats``, ``_core.edge_max_backward``); elsewhere PyTorch ops.
+    """
+
+    @staticmethod
+    def forward(ctx, z, weight, bias, running_mean, running_var, momentum, eps):
+        wide = torch.promote_types(z.dtype, torch.float32)
+        batch, points, k, channels = z.shape
+        count = batch * points * k
+        rust = _rust_lanes(z)
+        with torch.no_grad(), torch.autocast(z.device.type, enabled=False):
+            z = z.contiguous()
+            if rust:
+                from ipfn_fast import _core
+
+                top = torch.empty(batch, points, channels, dtype=torch.float32)
+                arg = torch.empty(batch, points, channels, dtype=torch.uint8)
+                sums, squares = _core.edge_max_stats(
+                    _int16_view(z.view(count, channels)), k, top.view(-1, channels).numpy(),
+                    arg.view(-1, channels).numpy(), torch.get_num_threads())
+                mean, invstd = _batch_statistics(sums, squares, count, running_mean,
+                                                 running_var, momentum, eps, wide)
+            else:
+                _, mean, invstd = torch.native_batch_norm(
+                    z.reshape(-1, channels), None, None, running_mean, running_var, True,
+                    momentum, eps)
+                top, arg = z.max(dim=2)
+            centred = top.to(wide) - mean
+            pre = centred * (invstd * weight) + bias
+            mask = pre > 0
+        ctx.rust = rust
+        ctx.save_for_backward(z, arg, mean, invstd, centred, weight, mask)
+        return pre.clamp_min_(0)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        z, arg, mean, invstd, centred, weight, mask = ctx.saved_tensors
+        batch, points, k, channels = z.shape
+        count = batch * points * k
+        g = grad_out * mask  # (B, N, C)
+        grad_bias = g.sum((0, 1))
+        grad_weight = (g * centred * invstd).sum((0, 1))
+        g_hat = g * weight  # d loss / d normalised max
+        grad_top = g_hat * invstd
+        # mean and invstd = (var + eps)^-1/2 depend on every edge of their channel.
+        grad_mean = -grad_top.sum((0, 1))
+        grad_var = (g_hat * centred).sum((0, 1)) * (-0.5) * invstd**3
+        b = grad_var * (2.0 / count)
+        a = grad_mean / count - b * mean
+        grad_z = torch.empty_like(z)
+        if ctx.rust:
+            from ipfn_fast import _core
+
+            _core.edge_max_backward(
+                _int16_view(z.view(count, channels)), arg.view(-1, channels).numpy(),
+                a.float().contiguous().numpy(), b.float().contiguous().numpy(),
+                grad_top.float().contiguous().view(-1, channels).numpy(), k,
+                _int16_view(grad_z.view(count, channels)), torch.get_num_threads())
+        else:
+            torch.addcmul(a, z, b, out=grad_z)  # computed in float32, stored in z's dtype
+            grad_z.scatter_add_(2, arg.unsqueeze(2), grad_top.unsqueeze(2).to(z.dtype))
+        return grad_z, grad_weight, grad_bias, None, None, None, None
 
 
 class DynamicEdgeConv(nn.Module):
@@ -139,10 +389,11 @@ class DynamicEdgeConv(nn.Module):
         w_center, w_diff = self.edge1.weight.split(self.in_channels, dim=1)
         per_center = nn.functional.linear(x, w_center - w_diff, self.edge1.bias)  # (B, N, F')
         per_neighbour = nn.functional.linear(x, w_diff)  # (B, N, F')
-        edges = per_center.unsqueeze(2) + gather_neighbours(per_neighbour, index)
-        edges = torch.relu(batch_norm_last(self.edge1_norm, edges))
-        edges = torch.relu(batch_norm_last(self.edge2_norm, self.edge2(edges)))
-        return self.node(x) + edges.amax(dim=2)
+        edges = gather_relu_batch_norm(self.edge1_norm, per_center, per_neighbour, index)
+        if not _RUST_EDGE_PASSES[0]:
+            edges = torch.relu(batch_norm_last(self.edge2_norm, self.edge2(edges)))
+            return self.node(x) + edges.amax(dim=2)
+        return self.node(x) + max_relu_batch_norm(self.edge2, self.edge2_norm, edges)
 
     def forward_reference(self, x: Tensor, graph_features: Tensor | None = None) -> Tensor:
         """The formula as written: concatenate ``[h_i, h_j - h_i]`` on every edge."""

@@ -35,6 +35,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
                         help="bfloat16 autocast of the network (auto: where the CPU/GPU has it)")
     parser.add_argument("--init-from", default=None,
                         help="new run only: start from these weights (a model .safetensors)")
+    parser.add_argument("--widen", action="store_true",
+                        help="with --init-from: the weights may be of a narrower network (same "
+                             "T, k and layer counts), widened to --preset with its function kept")
     parser.add_argument("--snapshot-every", type=int, default=0,
                         help="write model-only snapshots every this many steps (0 = none)")
     parser.add_argument("--set-lr", type=float, default=None,
@@ -169,7 +172,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                       device=args.device)
     resumed = trainer.load()
     if args.init_from and not resumed:
-        trainer.init_weights_from(args.init_from)
+        trainer.init_weights_from(args.init_from, widen=args.widen)
     if args.set_lr is not None:
         trainer.set_lr(args.set_lr)
     n_clouds = len(bank.all_clouds())

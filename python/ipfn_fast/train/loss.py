@@ -42,10 +42,21 @@ def _nearest_in_batch(queries: torch.Tensor, targets: torch.Tensor) -> torch.Ten
     """For every query point the nearest target point of the same patch.
 
     ``queries (B, N, 3)``, ``targets (B, M, 3)`` -> ``(B, N, 3)`` (no gradient to targets'
-    choice; the index is a constant of the loss). Distances in float32 even under autocast.
+    choice; the index is a constant of the loss). Distances in float32 even under autocast;
+    the lowest index wins a tie. On the CPU a KD-tree per patch (Rust core): ``cdist`` +
+    ``argmin`` writes the (B, N, M) matrix and took 13 % of a ``lite`` training step.
     """
     with torch.no_grad():
-        index = torch.cdist(queries.detach().float(), targets.float()).argmin(dim=-1)
+        if queries.device.type == "cpu":
+            from ipfn_fast.ops import KDTree
+
+            q = queries.detach().float().numpy()
+            t = targets.detach().float().numpy()
+            threads = torch.get_num_threads()
+            index = torch.from_numpy(np.stack([KDTree(t[b], threads).nearest(q[b])[0]
+                                               for b in range(len(q))]))
+        else:
+            index = torch.cdist(queries.detach().float(), targets.float()).argmin(dim=-1)
     return targets.gather(1, index.unsqueeze(-1).expand(-1, -1, 3))
 
 

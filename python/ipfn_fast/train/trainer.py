@@ -189,16 +189,21 @@ class Trainer:
         self.init_from = meta.get("init_from")
         return True
 
-    def init_weights_from(self, weights: str | Path) -> None:
+    def init_weights_from(self, weights: str | Path, widen: bool = False) -> None:
         """Start a new run from the weights of a model file (``.safetensors`` of
         :func:`ipfn_fast.save_model` or a checkpoint): a warm start. The architecture must
-        match except for the input scaling (``patch_radius``), which this run's config sets.
+        match except for the input scaling (``patch_radius``), which this run's config sets;
+        with ``widen`` it may also be narrower (same T, k and layer counts), and the run
+        starts from its function in this run's wider architecture
+        (:func:`ipfn_fast.nn.widen.widen`, seeded by the run's seed).
 
         Raises:
             ValueError: the run has already taken steps, or the architectures differ.
         """
         from dataclasses import replace
 
+        from ipfn_fast.nn.widen import can_widen
+        from ipfn_fast.nn.widen import widen as widen_model
         from ipfn_fast.weights import load_model
 
         if self.step:
@@ -213,10 +218,13 @@ class Trainer:
         mine = replace(self.model_config, preset="custom", patch_radius=None)
         theirs = replace(source.config, preset="custom", patch_radius=None)
         if mine != theirs:
-            raise ValueError(f"{weights}: architecture {source.config} does not match "
-                             f"{self.model_config}")
+            reason = can_widen(theirs, mine) if widen else "use widen to grow it"
+            if reason is not None:
+                raise ValueError(f"{weights}: architecture {source.config} does not match "
+                                 f"{self.model_config} ({reason})")
+            source = widen_model(source, self.model_config, seed=self.config.seed)
         self.model.load_state_dict(source.state_dict())
-        self.init_from = str(weights)
+        self.init_from = str(weights) + (" (widened)" if mine != theirs else "")
 
     def set_lr(self, lr: float) -> None:
         """Set the learning rate by hand (a manual step of the schedule, e.g. on resume).

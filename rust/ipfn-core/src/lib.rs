@@ -7,6 +7,7 @@
 //! result for every thread count.
 pub mod edge;
 pub mod edge_fused;
+pub mod edge_train;
 pub mod error;
 pub mod feature_knn;
 pub mod fps;

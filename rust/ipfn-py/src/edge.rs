@@ -4,7 +4,11 @@
 //! `tensor.view(torch.int16).numpy()`); all arrays of one call share the precision. The
 //! outputs are written in place (views of preallocated PyTorch buffers).
 use ipfn_core::edge::{self as core_edge, Bf16, EdgeRows, Lane};
-use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray2, PyUntypedArrayMethods};
+use ipfn_core::edge_train;
+use numpy::{
+    IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray2,
+    PyUntypedArrayMethods,
+};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -267,7 +271,322 @@ fn fused_path(width: usize, k: usize) -> &'static str {
     }
 }
 
+/// Per-channel sums and sums of squares (float64).
+type SumsAndSquares<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>);
+
+fn same_width(name: &str, got: usize, width: usize) -> PyResult<()> {
+    if got != width {
+        return Err(PyValueError::new_err(format!(
+            "{name} must have C = {width} columns like the per-point arrays, got {got}"
+        )));
+    }
+    Ok(())
+}
+
+/// edge_max_stats(z (R k, C), k, top (R, C) float32, arg (R, C) uint8, num_threads=1)
+/// -> (sums (C,) float64, squares (C,) float64)
+///
+/// The forward pass of the training edge head over the edge tensor ``z`` (float32, or
+/// bfloat16 as int16 bit patterns): per point and channel the max over its ``k`` edges
+/// into ``top`` and the edge it came from into ``arg`` (the first on ties); per channel
+/// the sum and the sum of squares of all ``R k`` edges (BatchNorm's batch statistics).
+#[pyfunction]
+#[pyo3(signature = (z, k, top, arg, num_threads=1))]
+fn edge_max_stats<'py>(
+    py: Python<'py>,
+    z: Ro2<'_>,
+    k: usize,
+    mut top: PyReadwriteArray2<'_, f32>,
+    mut arg: PyReadwriteArray2<'_, u8>,
+    num_threads: i64,
+) -> PyResult<SumsAndSquares<'py>> {
+    let width = top.shape()[1];
+    same_width("arg", arg.shape()[1], width)?;
+    let (mut sums, mut squares) = (vec![0.0f64; width], vec![0.0f64; width]);
+    let top_s = rw_slice("top", &mut top)?;
+    let arg_s = rw_slice("arg", &mut arg)?;
+    match z {
+        Ro2::F32(z) => {
+            same_width("z", z.shape()[1], width)?;
+            let z = flat("z", &z)?;
+            py.detach(|| {
+                edge_train::edge_max_stats(z, k, top_s, arg_s, &mut sums, &mut squares, num_threads)
+            })
+        }
+        Ro2::Bf16(z) => {
+            same_width("z", z.shape()[1], width)?;
+            let z = as_bf16(flat("z", &z)?);
+            py.detach(|| {
+                edge_train::edge_max_stats(z, k, top_s, arg_s, &mut sums, &mut squares, num_threads)
+            })
+        }
+    }
+    .map_err(to_py)?;
+    Ok((sums.into_pyarray(py), squares.into_pyarray(py)))
+}
+
+/// edge_max_backward(z (R k, C), arg (R, C) uint8, a (C,) float32, b (C,) float32,
+/// grad_top (R, C) float32, k, grad_z (R k, C), num_threads=1) -> None
+///
+/// The backward pass of the training edge head, written into ``grad_z`` (``z``'s dtype):
+/// ``grad_z[r k + j, c] = a[c] + b[c] z[r k + j, c] + (j == arg[r, c]) grad_top[r, c]``,
+/// computed in float32 and rounded once.
+#[pyfunction]
+#[pyo3(signature = (z, arg, a, b, grad_top, k, grad_z, num_threads=1))]
+#[allow(clippy::too_many_arguments)]
+fn edge_max_backward(
+    py: Python<'_>,
+    z: Ro2<'_>,
+    arg: PyReadonlyArray2<'_, u8>,
+    a: PyReadonlyArray1<'_, f32>,
+    b: PyReadonlyArray1<'_, f32>,
+    grad_top: PyReadonlyArray2<'_, f32>,
+    k: usize,
+    grad_z: Rw2<'_>,
+    num_threads: i64,
+) -> PyResult<()> {
+    let width = grad_top.shape()[1];
+    same_width("arg", arg.shape()[1], width)?;
+    let (arg, a, b, g) = (
+        flat("arg", &arg)?,
+        flat("a", &a)?,
+        flat("b", &b)?,
+        flat("grad_top", &grad_top)?,
+    );
+    match (z, grad_z) {
+        (Ro2::F32(z), Rw2::F32(mut out)) => {
+            same_width("z", z.shape()[1], width)?;
+            let z = flat("z", &z)?;
+            let out = rw_slice("grad_z", &mut out)?;
+            py.detach(|| edge_train::edge_max_backward(z, arg, a, b, g, k, out, num_threads))
+        }
+        (Ro2::Bf16(z), Rw2::Bf16(mut out)) => {
+            same_width("z", z.shape()[1], width)?;
+            let z = as_bf16(flat("z", &z)?);
+            let out = as_bf16_mut(rw_slice("grad_z", &mut out)?);
+            py.detach(|| edge_train::edge_max_backward(z, arg, a, b, g, k, out, num_threads))
+        }
+        _ => Err(PyValueError::new_err(
+            "z and grad_z must both be float32 or both bfloat16 as int16 bit patterns",
+        ))?,
+    }
+    .map_err(to_py)
+}
+
+/// Borrow `(rows, C)` arrays of one precision as slices of `T` (float32, or bfloat16 from
+/// int16 bit patterns).
+fn pair_f32<'a>(
+    centre: &'a Ro2<'_>,
+    neighbour: &'a Ro2<'_>,
+) -> PyResult<Option<(&'a [f32], &'a [f32])>> {
+    match (centre, neighbour) {
+        (Ro2::F32(c), Ro2::F32(n)) => Ok(Some((flat("centre", c)?, flat("neighbour", n)?))),
+        _ => Ok(None),
+    }
+}
+
+fn pair_bf16<'a>(
+    centre: &'a Ro2<'_>,
+    neighbour: &'a Ro2<'_>,
+) -> PyResult<Option<(&'a [Bf16], &'a [Bf16])>> {
+    match (centre, neighbour) {
+        (Ro2::Bf16(c), Ro2::Bf16(n)) => Ok(Some((
+            as_bf16(flat("centre", c)?),
+            as_bf16(flat("neighbour", n)?),
+        ))),
+        _ => Ok(None),
+    }
+}
+
+fn gather_rows(
+    centre: &Ro2<'_>,
+    index: &PyReadonlyArray2<'_, i64>,
+    n: usize,
+) -> edge_train::GatherRows {
+    let width = match centre {
+        Ro2::F32(c) => c.shape()[1],
+        Ro2::Bf16(c) => c.shape()[1],
+    };
+    edge_train::GatherRows {
+        n,
+        k: index.shape()[1],
+        width,
+    }
+}
+
+fn mixed_pair() -> PyErr {
+    PyValueError::new_err(
+        "centre, neighbour (and y / grad_y) must all be float32 or all bfloat16 as int16 bit patterns",
+    )
+}
+
+/// edge_gather_stats(centre (R, C), neighbour (R, C), index (R, k) int64, n,
+/// num_threads=1) -> (sums (C,) float64, squares (C,) float64)
+///
+/// The BatchNorm statistics of the first edge layer's sums ``e = centre_i + neighbour_m``
+/// (``m`` the ``j``-th neighbour of ``i`` in its patch of ``n`` points) over all ``R k``
+/// edges, without storing ``e``.
+#[pyfunction]
+#[pyo3(signature = (centre, neighbour, index, n, num_threads=1))]
+fn edge_gather_stats<'py>(
+    py: Python<'py>,
+    centre: Ro2<'_>,
+    neighbour: Ro2<'_>,
+    index: PyReadonlyArray2<'_, i64>,
+    n: usize,
+    num_threads: i64,
+) -> PyResult<SumsAndSquares<'py>> {
+    let rows = gather_rows(&centre, &index, n);
+    let idx = flat("index", &index)?;
+    let (mut sums, mut squares) = (vec![0.0f64; rows.width], vec![0.0f64; rows.width]);
+    if let Some((c, nb)) = pair_f32(&centre, &neighbour)? {
+        py.detach(|| {
+            edge_train::edge_gather_stats(c, nb, idx, rows, &mut sums, &mut squares, num_threads)
+        })
+    } else if let Some((c, nb)) = pair_bf16(&centre, &neighbour)? {
+        py.detach(|| {
+            edge_train::edge_gather_stats(c, nb, idx, rows, &mut sums, &mut squares, num_threads)
+        })
+    } else {
+        return Err(mixed_pair());
+    }
+    .map_err(to_py)?;
+    Ok((sums.into_pyarray(py), squares.into_pyarray(py)))
+}
+
+/// edge_gather_norm_relu(centre, neighbour, index, n, scale (C,) float32, shift (C,)
+/// float32, y (R k, C), num_threads=1) -> None
+///
+/// ``y[i k + j] = ReLU((centre_i + neighbour_m) scale + shift)``: the first edge layer's
+/// BatchNorm (folded) and ReLU, written into ``y`` (the inputs' precision).
+#[pyfunction]
+#[pyo3(signature = (centre, neighbour, index, n, scale, shift, y, num_threads=1))]
+#[allow(clippy::too_many_arguments)]
+fn edge_gather_norm_relu(
+    py: Python<'_>,
+    centre: Ro2<'_>,
+    neighbour: Ro2<'_>,
+    index: PyReadonlyArray2<'_, i64>,
+    n: usize,
+    scale: PyReadonlyArray1<'_, f32>,
+    shift: PyReadonlyArray1<'_, f32>,
+    y: Rw2<'_>,
+    num_threads: i64,
+) -> PyResult<()> {
+    let rows = gather_rows(&centre, &index, n);
+    let (idx, a, b) = (
+        flat("index", &index)?,
+        flat("scale", &scale)?,
+        flat("shift", &shift)?,
+    );
+    match y {
+        Rw2::F32(mut y) => {
+            let (c, nb) = pair_f32(&centre, &neighbour)?.ok_or_else(mixed_pair)?;
+            let y = rw_slice("y", &mut y)?;
+            py.detach(|| edge_train::edge_gather_norm_relu(c, nb, idx, rows, a, b, y, num_threads))
+        }
+        Rw2::Bf16(mut y) => {
+            let (c, nb) = pair_bf16(&centre, &neighbour)?.ok_or_else(mixed_pair)?;
+            let y = as_bf16_mut(rw_slice("y", &mut y)?);
+            py.detach(|| edge_train::edge_gather_norm_relu(c, nb, idx, rows, a, b, y, num_threads))
+        }
+    }
+    .map_err(to_py)
+}
+
+/// edge_gather_backward(centre, neighbour, index, n, mean, invstd, weight, bias (C,)
+/// float32, grad_y (R k, C), grad_centre (R, C) float32, grad_neighbour (R, C) float32,
+/// grad_weight (C,) float32, grad_bias (C,) float32, num_threads=1) -> None
+///
+/// Backward of ``y = ReLU(BatchNorm(centre_i + neighbour_m))`` in training mode (batch
+/// statistics ``mean``, ``invstd``): the gradients of the per-point rows, of the
+/// BatchNorm's weight and bias, written in place. Two passes over ``grad_y``.
+#[pyfunction]
+#[pyo3(signature = (centre, neighbour, index, n, mean, invstd, weight, bias, grad_y,
+                    grad_centre, grad_neighbour, grad_weight, grad_bias, num_threads=1))]
+#[allow(clippy::too_many_arguments)]
+fn edge_gather_backward(
+    py: Python<'_>,
+    centre: Ro2<'_>,
+    neighbour: Ro2<'_>,
+    index: PyReadonlyArray2<'_, i64>,
+    n: usize,
+    mean: PyReadonlyArray1<'_, f32>,
+    invstd: PyReadonlyArray1<'_, f32>,
+    weight: PyReadonlyArray1<'_, f32>,
+    bias: PyReadonlyArray1<'_, f32>,
+    grad_y: Ro2<'_>,
+    mut grad_centre: PyReadwriteArray2<'_, f32>,
+    mut grad_neighbour: PyReadwriteArray2<'_, f32>,
+    mut grad_weight: numpy::PyReadwriteArray1<'_, f32>,
+    mut grad_bias: numpy::PyReadwriteArray1<'_, f32>,
+    num_threads: i64,
+) -> PyResult<()> {
+    let rows = gather_rows(&centre, &index, n);
+    let idx = flat("index", &index)?;
+    let norm = edge_train::EdgeNorm {
+        mean: flat("mean", &mean)?,
+        invstd: flat("invstd", &invstd)?,
+        weight: flat("weight", &weight)?,
+        bias: flat("bias", &bias)?,
+    };
+    let gc = rw_slice("grad_centre", &mut grad_centre)?;
+    let gn = rw_slice("grad_neighbour", &mut grad_neighbour)?;
+    let gw = grad_weight
+        .as_slice_mut()
+        .map_err(|_| PyValueError::new_err("grad_weight must be C-contiguous"))?;
+    let gb = grad_bias
+        .as_slice_mut()
+        .map_err(|_| PyValueError::new_err("grad_bias must be C-contiguous"))?;
+    match grad_y {
+        Ro2::F32(g) => {
+            let (c, nb) = pair_f32(&centre, &neighbour)?.ok_or_else(mixed_pair)?;
+            let g = flat("grad_y", &g)?;
+            py.detach(|| {
+                edge_train::edge_gather_backward(
+                    c,
+                    nb,
+                    idx,
+                    rows,
+                    norm,
+                    g,
+                    gc,
+                    gn,
+                    gw,
+                    gb,
+                    num_threads,
+                )
+            })
+        }
+        Ro2::Bf16(g) => {
+            let (c, nb) = pair_bf16(&centre, &neighbour)?.ok_or_else(mixed_pair)?;
+            let g = as_bf16(flat("grad_y", &g)?);
+            py.detach(|| {
+                edge_train::edge_gather_backward(
+                    c,
+                    nb,
+                    idx,
+                    rows,
+                    norm,
+                    g,
+                    gc,
+                    gn,
+                    gw,
+                    gb,
+                    num_threads,
+                )
+            })
+        }
+    }
+    .map_err(to_py)
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(edge_gather_stats, m)?)?;
+    m.add_function(wrap_pyfunction!(edge_gather_norm_relu, m)?)?;
+    m.add_function(wrap_pyfunction!(edge_gather_backward, m)?)?;
+    m.add_function(wrap_pyfunction!(edge_max_stats, m)?)?;
+    m.add_function(wrap_pyfunction!(edge_max_backward, m)?)?;
     m.add_function(wrap_pyfunction!(edge_relu, m)?)?;
     m.add_function(wrap_pyfunction!(edge_max, m)?)?;
     m.add_function(wrap_pyfunction!(edge_conv_bf16, m)?)?;
