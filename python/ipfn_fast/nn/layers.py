@@ -110,8 +110,8 @@ def max_relu_batch_norm(linear: nn.Linear, norm: nn.BatchNorm1d, edges: Tensor) 
     the ReLU run on ``(B, N, C)`` instead of ``(B, N, k, C)``. Channels with a negative
     scale take the min as the max of ``-z``, by flipping the sign of their rows of the
     Linear (no extra pass). In training mode the batch statistics are still those of all
-    edges (BatchNorm's own kernel, which also updates the running statistics), and the
-    backward pass over the edges is one fused pass (:class:`_MaxNormRelu`). Equal to the
+    edges and the running statistics are updated as BatchNorm does; the statistics and the
+    backward pass over the edges are one pass each (:class:`_MaxNormRelu`). Equal to the
     literal formula up to float rounding, gradients included (where two edges tie for the
     max the gradient may go to the other one). Measured on a ``lite`` training step in
     ``docs/results/bench_train_v07.txt``.
@@ -124,6 +124,8 @@ def max_relu_batch_norm(linear: nn.Linear, norm: nn.BatchNorm1d, edges: Tensor) 
     Returns:
         ``(B, N, C)``, in at least float32.
     """
+    if norm.running_mean is None or not norm.affine:  # not the layers of this package
+        return torch.relu(batch_norm_last(norm, linear(edges))).amax(dim=2)
     sign = torch.where(norm.weight.detach() >= 0, 1.0, -1.0).to(norm.weight.dtype)
     flipped = nn.functional.linear(edges, linear.weight * sign[:, None],
                                    None if linear.bias is None else linear.bias * sign)
@@ -204,7 +206,8 @@ def gather_relu_batch_norm(norm: nn.BatchNorm1d, per_center: Tensor, per_neighbo
     Returns:
         ``(B, N, k, C)`` in the rows' dtype.
     """
-    if norm.training and _rust_lanes(per_center, per_neighbour):
+    if (norm.training and norm.running_mean is not None and norm.affine
+            and _rust_lanes(per_center, per_neighbour)):
         momentum = _momentum(norm)
         return _GatherNormRelu.apply(per_center, per_neighbour, index, norm.weight, norm.bias,
                                      norm.running_mean, norm.running_var, momentum, norm.eps)

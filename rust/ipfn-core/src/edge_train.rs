@@ -85,15 +85,23 @@ pub fn edge_max_stats<T: Lane>(
             .map(|((top, arg), z)| stats_dispatch(wide, z, k, width, top, arg))
             .collect()
     });
+    add_partials(&partials, sums, squares);
+    Ok(())
+}
+
+/// Per-block partial sums added in block order (so the totals do not depend on the
+/// number of threads), overwriting `sums` and `squares`.
+fn add_partials(partials: &[(Vec<f64>, Vec<f64>)], sums: &mut [f64], squares: &mut [f64]) {
     sums.fill(0.0);
     squares.fill(0.0);
-    for (s, q) in &partials {
-        for c in 0..width {
-            sums[c] += s[c];
-            squares[c] += q[c];
+    for (s, q) in partials {
+        for (total, v) in sums.iter_mut().zip(s) {
+            *total += v;
+        }
+        for (total, v) in squares.iter_mut().zip(q) {
+            *total += v;
         }
     }
-    Ok(())
 }
 
 #[inline(always)]
@@ -309,14 +317,7 @@ pub fn edge_gather_stats<T: Lane>(
             })
             .collect()
     });
-    sums.fill(0.0);
-    squares.fill(0.0);
-    for (s, q) in &partials {
-        for c in 0..width {
-            sums[c] += s[c];
-            squares[c] += q[c];
-        }
-    }
+    add_partials(&partials, sums, squares);
     Ok(())
 }
 
@@ -490,12 +491,7 @@ pub fn edge_gather_backward<T: Lane>(
             .collect()
     });
     let (mut sum_g, mut sum_gx) = (vec![0.0f64; width], vec![0.0f64; width]);
-    for (s, q) in &partials {
-        for c in 0..width {
-            sum_g[c] += s[c];
-            sum_gx[c] += q[c];
-        }
-    }
+    add_partials(&partials, &mut sum_g, &mut sum_gx);
     let count = (patches * n * k) as f64;
     for c in 0..width {
         grad_bias[c] = sum_g[c] as f32;
@@ -887,5 +883,111 @@ mod tests {
         }
         let mut short = vec![Bf16(0); z.len() - 1];
         assert!(edge_max_backward(&z, &arg, &a, &b, &g, k, &mut short, 1).is_err());
+    }
+
+    /// Brute-force edges e = c_i + n_m of `b` patches of `n` points, `k` neighbours each.
+    fn gather_case(
+        b: usize,
+        n: usize,
+        k: usize,
+        width: usize,
+    ) -> (Vec<f32>, Vec<f32>, Vec<i64>, Vec<f32>) {
+        let pc: Vec<f32> = data(b * n, 1, width);
+        let pn: Vec<f32> = data(b * n, 1, width)
+            .iter()
+            .map(|v| 0.7 * v - 0.2)
+            .collect();
+        let idx: Vec<i64> = (0..b * n * k)
+            .map(|i| ((i * 31 + i / k * 7) % n) as i64)
+            .collect();
+        let mut e = vec![0.0f32; b * n * k * width];
+        for r in 0..b * n {
+            for j in 0..k {
+                let m = (r / n) * n + idx[r * k + j] as usize;
+                for c in 0..width {
+                    e[(r * k + j) * width + c] = pc[r * width + c] + pn[m * width + c];
+                }
+            }
+        }
+        (pc, pn, idx, e)
+    }
+
+    #[test]
+    fn gather_passes_match_the_stored_edges() {
+        let (b, n, k, width) = (3, 40, 5, 6);
+        let rows = GatherRows { n, k, width };
+        let (pc, pn, idx, e) = gather_case(b, n, k, width);
+        let (mut s, mut q) = (vec![0.0; width], vec![0.0; width]);
+        edge_gather_stats(&pc, &pn, &idx, rows, &mut s, &mut q, 2).unwrap();
+        let count = (b * n * k) as f64;
+        let (mut mean, mut invstd) = (vec![0.0f32; width], vec![0.0f32; width]);
+        for c in 0..width {
+            let col: Vec<f64> = (0..b * n * k).map(|i| e[i * width + c] as f64).collect();
+            let sum: f64 = col.iter().sum();
+            let sq: f64 = col.iter().map(|v| v * v).sum();
+            assert!((s[c] - sum).abs() < 1e-3 && (q[c] - sq).abs() < 1e-3);
+            let mu = sum / count;
+            mean[c] = mu as f32;
+            invstd[c] = (1.0 / (sq / count - mu * mu + 1e-5).sqrt()) as f32;
+        }
+        let weight: Vec<f32> = (0..width)
+            .map(|c| 0.5 + 0.25 * c as f32 - if c % 2 == 1 { 1.5 } else { 0.0 })
+            .collect();
+        let bias: Vec<f32> = (0..width).map(|c| 0.1 * c as f32 - 0.2).collect();
+        let scale: Vec<f32> = (0..width).map(|c| weight[c] * invstd[c]).collect();
+        let shift: Vec<f32> = (0..width).map(|c| bias[c] - mean[c] * scale[c]).collect();
+        let mut y = vec![0.0f32; e.len()];
+        edge_gather_norm_relu(&pc, &pn, &idx, rows, &scale, &shift, &mut y, 2).unwrap();
+        for (i, (&got, &v)) in y.iter().zip(&e).enumerate() {
+            let c = i % width;
+            assert!((got - (v * scale[c] + shift[c]).max(0.0)).abs() < 1e-5);
+        }
+        // Backward against the BatchNorm formula on the stored edges, in float64.
+        let grad_y: Vec<f32> = (0..e.len())
+            .map(|i| ((i * 37 % 101) as f32 / 101.0) - 0.5)
+            .collect();
+        let norm = EdgeNorm {
+            mean: &mean,
+            invstd: &invstd,
+            weight: &weight,
+            bias: &bias,
+        };
+        let (mut gc, mut gn) = (vec![0.0f32; pc.len()], vec![0.0f32; pc.len()]);
+        let (mut gw, mut gb) = (vec![0.0f32; width], vec![0.0f32; width]);
+        edge_gather_backward(
+            &pc, &pn, &idx, rows, norm, &grad_y, &mut gc, &mut gn, &mut gw, &mut gb, 2,
+        )
+        .unwrap();
+        let (mut want_c, mut want_n) = (vec![0.0f64; pc.len()], vec![0.0f64; pc.len()]);
+        for c in 0..width {
+            let x_hat = |i: usize| (e[i * width + c] - mean[c]) as f64 * invstd[c] as f64;
+            let g = |i: usize| {
+                let on = x_hat(i) * weight[c] as f64 + bias[c] as f64 > 0.0;
+                if on {
+                    grad_y[i * width + c] as f64
+                } else {
+                    0.0
+                }
+            };
+            let total = b * n * k;
+            let mean_g: f64 = (0..total).map(g).sum::<f64>() / count;
+            let mean_gx: f64 = (0..total).map(|i| g(i) * x_hat(i)).sum::<f64>() / count;
+            assert!((gb[c] as f64 - mean_g * count).abs() < 1e-3);
+            assert!((gw[c] as f64 - mean_gx * count).abs() < 1e-3);
+            for r in 0..b * n {
+                for j in 0..k {
+                    let i = r * k + j;
+                    let grad_e =
+                        weight[c] as f64 * invstd[c] as f64 * (g(i) - mean_g - x_hat(i) * mean_gx);
+                    want_c[r * width + c] += grad_e;
+                    want_n[((r / n) * n + idx[i] as usize) * width + c] += grad_e;
+                }
+            }
+        }
+        for (got, want) in gc.iter().zip(&want_c).chain(gn.iter().zip(&want_n)) {
+            assert!((*got as f64 - want).abs() < 1e-4, "{got} vs {want}");
+        }
+        let bad: Vec<i64> = idx.iter().map(|&i| i + n as i64).collect();
+        assert!(edge_gather_stats(&pc, &pn, &bad, rows, &mut s, &mut q, 1).is_err());
     }
 }

@@ -373,8 +373,7 @@ fn edge_max_backward(
     .map_err(to_py)
 }
 
-/// Borrow `(rows, C)` arrays of one precision as slices of `T` (float32, or bfloat16 from
-/// int16 bit patterns).
+/// The centre and neighbour rows as float32 slices, if both are float32.
 fn pair_f32<'a>(
     centre: &'a Ro2<'_>,
     neighbour: &'a Ro2<'_>,
@@ -385,6 +384,7 @@ fn pair_f32<'a>(
     }
 }
 
+/// The centre and neighbour rows as bfloat16 slices, if both are int16 bit patterns.
 fn pair_bf16<'a>(
     centre: &'a Ro2<'_>,
     neighbour: &'a Ro2<'_>,
