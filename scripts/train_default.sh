@@ -25,7 +25,7 @@
 # steps and was stopped at step 610: its log is committed, no checkpoint.
 # v0.7: run v7_wide, the v0.1 weights widened to the medium widths with k = 16 (1.05 M
 # parameters, ipfn_fast.nn.widen: the same function at step 0), on v0.1's own recipe
-# (Poisson-disk only, noise 0.5-2 %, no range noise), resumes with:
+# (Poisson-disk only, noise 0.5-2 %, no range noise), ran with:
 #   RUN_DIR=runs/v7_wide PRESET=medium LR=5e-5 LOSS_BALANCE=none VAL_EVERY=100 \
 #     INIT_FROM=python/ipfn_fast/weights/default.safetensors scripts/train_default.sh \
 #     --k 16 --widen --samplings poisson --sigma-range 0.005,0.02 --range-noise-share 0 \
@@ -34,7 +34,8 @@
 # (v0.1 scores 0.5641 on those settings and seed: scripts/val_score.py --weights default
 # --settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7). Its first two attempts on
 # the broadened v3 data (runs/v7_wide_lr1e-4, runs/v7_wide_lr3e-5: logs only) fell to
-# 0.759 and 0.691 at step 100 and were stopped.
+# 0.759 and 0.691 at step 100 and were stopped. It reached v0.1's level (0.565 at step
+# 1300, --set-lr 2e-5 at step 408) and flattened by step 1800; closed, log committed.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
