@@ -124,7 +124,8 @@ def max_relu_batch_norm(linear: nn.Linear, norm: nn.BatchNorm1d, edges: Tensor) 
     Returns:
         ``(B, N, C)``, in at least float32.
     """
-    if norm.running_mean is None or not norm.affine:  # not the layers of this package
+    if not _RUST_EDGE_PASSES[0] or norm.running_mean is None or not norm.affine:
+        # The literal head: pytorch_edge_ops(), or a BatchNorm unlike this package's.
         return torch.relu(batch_norm_last(norm, linear(edges))).amax(dim=2)
     sign = torch.where(norm.weight.detach() >= 0, 1.0, -1.0).to(norm.weight.dtype)
     flipped = nn.functional.linear(edges, linear.weight * sign[:, None],
@@ -173,8 +174,9 @@ _RUST_EDGE_PASSES = [True]
 @contextlib.contextmanager
 def pytorch_edge_ops():
     """Within this context :class:`DynamicEdgeConv` runs its edge MLP as PyTorch ops on the
-    whole ``(B, N, k, C)`` edge tensor (BatchNorm on every edge, then the max), as on a GPU:
-    the baseline of ``benches/bench_train.py`` and a cross-check of the Rust passes.
+    whole ``(B, N, k, C)`` edge tensor (BatchNorm on every edge, then the max), as v0.6 did:
+    the baseline of ``benches/bench_train.py`` and a cross-check of the Rust passes. (On a
+    GPU the max is still taken before the BatchNorm, in PyTorch ops.)
     Process-wide (not thread-local): for benchmarks and tests."""
     _RUST_EDGE_PASSES[0] = False
     try:
@@ -393,9 +395,6 @@ class DynamicEdgeConv(nn.Module):
         per_center = nn.functional.linear(x, w_center - w_diff, self.edge1.bias)  # (B, N, F')
         per_neighbour = nn.functional.linear(x, w_diff)  # (B, N, F')
         edges = gather_relu_batch_norm(self.edge1_norm, per_center, per_neighbour, index)
-        if not _RUST_EDGE_PASSES[0]:
-            edges = torch.relu(batch_norm_last(self.edge2_norm, self.edge2(edges)))
-            return self.node(x) + edges.amax(dim=2)
         return self.node(x) + max_relu_batch_norm(self.edge2, self.edge2_norm, edges)
 
     def forward_reference(self, x: Tensor, graph_features: Tensor | None = None) -> Tensor:
