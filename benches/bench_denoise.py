@@ -4,10 +4,12 @@ the pre/post-processing share, and stitching against numpy in the same run.
     python benches/bench_denoise.py                           # lite 50K + paper 50K (~10 min)
     python benches/bench_denoise.py --presets lite --rounds 3 # lite only (~2 min)
     python benches/bench_denoise.py --points 10000 --seed-k 3
+    python benches/bench_denoise.py --presets lite,medium:k=16,runs/v8/w.safetensors --paper-rounds 2
 
 A noisy (1 %) Poisson-disk sample of a procedural torus (no data files needed). ``lite`` runs
-the shipped weights, ``paper`` random weights of the paper's architecture (speed does not
-depend on the values). The precisions alternate round by round so that a shared machine's
+the shipped weights, ``paper`` (any preset, ``NAME:k=N`` with another k) random weights of
+that architecture (speed does not depend on the values), a ``.safetensors`` path those
+weights; all but ``lite`` run ``--paper-rounds`` rounds. The precisions alternate round by round so that a shared machine's
 load hits both alike; times are medians.
 
 Columns: seconds and points/s of the whole call; ``pre/post`` = the share of the wall time
@@ -159,9 +161,14 @@ def main() -> int:
         if preset == "lite":
             model = None
             config = pipeline.resolve_model(None).config
-        else:
+        elif preset.endswith(".safetensors"):
+            model = ipfn_fast.load_model(preset).eval().fuse()
+            config = model.config
+        else:  # random weights: "medium" or "medium:k=16"
+            name, _, k = preset.partition(":k=")
             torch.manual_seed(0)
-            model = IterativePFN(config_from_preset(preset)).eval().fuse()
+            overrides = {"k": int(k)} if k else {}
+            model = IterativePFN(config_from_preset(name, **overrides)).eval().fuse()
             config = model.config
         ipfn_fast.denoise(noisy[:3000], model, **options)  # warm-up: weights, pools, kernels
         times: dict[str, list[tuple[float, float]]] = {"float32": [], "auto": []}

@@ -4,6 +4,7 @@
     python scripts/eval_guard.py --weights v01=default,v3=runs/v3/weights.safetensors
     python scripts/eval_guard.py --weights "" --caps "" --policy-lownoise v4=runs/v4_low/best.safetensors
     python scripts/eval_guard.py --weights "" --caps "" --shapes train   # the 36 other meshes
+    python scripts/eval_guard.py --weights "" --caps "" --policy-default v8=runs/v8_medium/best.safetensors
 
 The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds) of the 6 evaluation meshes at
 10K points, Poisson-disk and scan-line samples, noise 0-2.5 %. ``auto`` is ``denoise``
@@ -11,7 +12,10 @@ with its defaults (the shipped weights with ``guard="auto"``); every ``--weights
 one ``denoise(..., model, guard=None)`` per cloud (precision ``auto``), then
 ``denoise``'s plain cap (pipeline.cap_displacement) at c = 1.5, 2, 3 applied to its
 displacements. ``auto NAME`` (``--policy-lownoise``) is the default policy with NAME's
-weights in place of the shipped ``lownoise`` (pipeline.LOW_NOISE_MODEL). Prints the CD of each variant per cloud and a
+weights in place of the shipped ``lownoise`` (pipeline.LOW_NOISE_MODEL); ``policy NAME``
+(``--policy-default``) is the default policy with NAME's weights in place of the shipped
+``default`` (``denoise(noisy, NAME)``: the shipped ``lownoise`` still takes the clouds
+read below 0.75 %). Prints the CD of each variant per cloud and a
 table of means (x 1e5) with the number of shapes that came out worse than their input; at
 noise 0 (where any move is worse) the table gives the mean displacement in % of the
 unit-sphere radius instead (the issue's bound: 0.1 %).
@@ -58,6 +62,9 @@ def main() -> None:
                         help="comma list of NAME=WEIGHTS: also the default policy with these "
                              "as its low-noise weights (column 'auto NAME'); a training "
                              "checkpoint (best.safetensors) is exported first")
+    parser.add_argument("--policy-default", default="",
+                        help="comma list of NAME=WEIGHTS: also the default policy with these "
+                             "as its default weights (column 'policy NAME')")
     parser.add_argument("--meshes", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
     parser.add_argument("--shapes", default=",".join(SHAPES),
@@ -68,7 +75,10 @@ def main() -> None:
     caps = [float(c) for c in args.caps.split(",") if c.strip()]
     candidates = {name: _weights_file(path) for name, path in
                   (item.split("=", 1) for item in args.policy_lownoise.split(",") if item.strip())}
-    names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates)] + [
+    defaults = {name: _weights_file(path) for name, path in
+                (item.split("=", 1) for item in args.policy_default.split(",") if item.strip())}
+    names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates),
+             *(f"policy {n}" for n in defaults)] + [
         f"{w}{suffix}" for w in weights
                                               for suffix in ("", *(f" cap {c:g}" for c in caps))]
     files = sorted(p for p in args.meshes.iterdir()
@@ -93,6 +103,8 @@ def main() -> None:
                 variants[f"auto {name}"] = ipfn_fast.denoise(c.noisy)
             finally:
                 pipeline.LOW_NOISE_MODEL = "lownoise"
+        for name, path in defaults.items():
+            variants[f"policy {name}"] = ipfn_fast.denoise(c.noisy, path)
         for name, model in weights.items():
             out = ipfn_fast.denoise(c.noisy, model, guard=None)
             variants[name] = out

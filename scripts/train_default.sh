@@ -36,6 +36,15 @@
 # the broadened v3 data (runs/v7_wide_lr1e-4, runs/v7_wide_lr3e-5: logs only) fell to
 # 0.759 and 0.691 at step 100 and were stopped. It reached v0.1's level (0.565 at step
 # 1300, --set-lr 2e-5 at step 408) and flattened by step 1800; closed, log committed.
+# v0.8: run v8_medium, the medium preset with k = 16 from scratch (identity start) on the
+# broadened samplings with noise 0.5-2.5 % and the paper's loss, BatchNorm statistics
+# re-estimated on 32 batches before every validation (--norm-batches, the default from
+# step 876 on; the running averages before), lr 5e-4, --set-lr 2.5e-4 at step 1240;
+# resume with:
+#   RUN_DIR=runs/v8_medium PRESET=medium LR=5e-4 LOSS_BALANCE=none VAL_EVERY=100 PATIENCE=3 \
+#     scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 --low-share 0 \
+#     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
+#     --steps 40000
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

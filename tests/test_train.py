@@ -211,8 +211,10 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
     assert config.sigma_range == (0.004, 0.012)
     assert (config.low_share, config.clean_share) == (0.5, 0.2)
     assert config.range_noise_share == 0.6 and config.freeze_norm
+    assert config.norm_batches == 0  # --freeze-norm keeps the statistics: no recalibration
     capsys.readouterr()
-    for flag, value in (("--sigma-range", "0.01"), ("--val-settings", "poisson")):
+    for flag, value in (("--sigma-range", "0.01"), ("--val-settings", "poisson"),
+                        ("--norm-batches", "-2")):
         assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                          flag, value]) == 2
         assert flag in capsys.readouterr().err
@@ -249,6 +251,98 @@ def test_freeze_norm_keeps_the_running_statistics_and_still_learns(tiny_mesh, tm
     assert any(not torch.equal(m.weight, a) for m, a in zip(norms, affine))
     assert all(m.training for m in trainer.model.modules()
                if not isinstance(m, torch.nn.BatchNorm1d))
+
+
+class _FixedBatches:
+    """A sampler stand-in: ``batch(i)`` is a fixed random patch batch per index."""
+
+    def __init__(self, config):
+        self.config = config
+        self.asked: list[int] = []
+
+    def batch(self, index):
+        self.asked.append(index)
+        g = np.random.default_rng(index % 1000)
+        return (torch.from_numpy(g.normal(size=(2, 40, 3)).astype(np.float32)),)
+
+
+def _norm_buffers(model):
+    return [(m.running_mean.clone(), m.running_var.clone()) for m in model.modules()
+            if isinstance(m, torch.nn.BatchNorm1d)]
+
+
+def test_recalibrated_norm_statistics_are_the_plain_mean_over_the_batches(tiny_mesh, tmp_path):
+    """recalibrate_norm: every BatchNorm's running statistics become the cumulative mean of
+    its batch statistics over the fixed batches, whatever they were before, the same in
+    the Rust training passes as in PyTorch's BatchNorm; the weights and the momentum stay."""
+    from ipfn_fast.nn.layers import pytorch_edge_ops
+
+    torch.manual_seed(0)
+    model = T.Trainer(TINY, T.TrainConfig(patch_size=40, batch_size=2), T.CloudBank(
+        [tiny_mesh], resolutions=(400,), cache_dir=tmp_path / "cache"), tmp_path).model
+    for m in model.modules():  # make every layer do something
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, std=0.5)
+    sampler = _FixedBatches(T.TrainConfig(batch_size=2, streams=2, patches_per_cloud=4))
+    weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k
+               and "num_batches" not in k}
+    model.eval()
+    T.recalibrate_norm(model, sampler, 3)
+    assert not model.training  # its mode is given back
+    # Fixed, spread batches: fresh instances per batch (stride streams * patches / batch).
+    assert sampler.asked == [T.NORM_BATCH_BASE + i * 4 for i in range(3)]
+    fast = _norm_buffers(model)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            assert m.momentum == 0.1 and int(m.num_batches_tracked) == 3
+            m.running_mean.fill_(7.0)  # stale statistics do not leak in
+    # By hand: under PyTorch ops every BatchNorm is called as a module; record the batch
+    # statistics of its inputs (channels on dim 1 of a 2-D or 3-D input).
+    seen: dict[torch.nn.Module, list] = {}
+
+    def record(module, inputs):
+        x = inputs[0].double()
+        dims = [d for d in range(x.dim()) if d != 1]
+        seen.setdefault(module, []).append((x.mean(dims), x.var(dims, unbiased=True)))
+
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    hooks = [m.register_forward_pre_hook(record) for m in norms]
+    with pytorch_edge_ops():
+        T.recalibrate_norm(model, sampler, 3)
+    for h in hooks:
+        h.remove()
+    assert set(seen) == set(norms) and all(len(v) == 3 for v in seen.values())
+    for m, (mean, var) in zip(norms, fast):
+        hand_mean = torch.stack([s[0] for s in seen[m]]).mean(0).float()
+        hand_var = torch.stack([s[1] for s in seen[m]]).mean(0).float()
+        torch.testing.assert_close(m.running_mean, hand_mean, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(m.running_var, hand_var, rtol=1e-5, atol=1e-6)
+        # The Rust passes (the default above) give the same statistics.
+        torch.testing.assert_close(mean, hand_mean, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(var, hand_var, rtol=1e-4, atol=1e-5)
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
+
+
+def test_validation_with_norm_batches_leaves_the_training_stream_alone(tiny_mesh, tmp_path):
+    """norm_batches re-estimates the statistics before a validation without drawing from
+    the training stream: the weights of two runs, with and without it, stay equal."""
+    runs = []
+    for n in (0, 2):
+        torch.manual_seed(0)
+        trainer = _trainer(tiny_mesh, tmp_path / f"n{n}", identity_start=False, norm_batches=n)
+        for _ in range(2):
+            trainer.train_step()
+        trainer.validate()  # no validation clouds: the score is nan, the recalibration runs
+        for _ in range(2):
+            trainer.train_step()
+        runs.append(trainer.model.state_dict())
+    for key, value in runs[0].items():
+        if "running" not in key and "num_batches" not in key:
+            assert torch.equal(value, runs[1][key]), key
+    with pytest.raises(ValueError, match="norm_batches"):
+        T.TrainConfig(norm_batches=-1)
+    with pytest.raises(ValueError, match="freeze_norm"):
+        T.TrainConfig(norm_batches=4, freeze_norm=True)
 
 
 def test_precision_choice():
@@ -421,6 +515,8 @@ def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
     header, last = rows[0].split(","), rows[-1].split(",")
     assert header[-3:] == ["val_score", "val_cd_poisson@0.015", "val_cd_scanline@0.0025"]
     assert float(last[-3]) > 0 and float(last[-1]) > 0  # validated at step 2
+    saved = read_checkpoint(out / "checkpoint.safetensors")[1]["train_config"]
+    assert saved["norm_batches"] == 32  # the default: precise BatchNorm before validating
     assert weights.exists() and weights.with_suffix(".json").exists()
     import ipfn_fast
 

@@ -13,9 +13,16 @@ from ipfn_fast.train.checkpoint import average_checkpoints, export_checkpoint
 from ipfn_fast.train.config import TrainConfig
 from ipfn_fast.train.data import CloudBank, PatchSampler, random_rotation
 from ipfn_fast.train.loss import adaptive_loss, target_sigmas
-from ipfn_fast.train.trainer import Trainer, bf16_supported, resolve_precision
+from ipfn_fast.train.trainer import (
+    NORM_BATCH_BASE,
+    Trainer,
+    bf16_supported,
+    recalibrate_norm,
+    resolve_precision,
+)
 
 __all__ = [
+    "NORM_BATCH_BASE",
     "CloudBank",
     "PatchSampler",
     "TrainConfig",
@@ -25,6 +32,7 @@ __all__ = [
     "bf16_supported",
     "export_checkpoint",
     "random_rotation",
+    "recalibrate_norm",
     "resolve_precision",
     "target_sigmas",
 ]

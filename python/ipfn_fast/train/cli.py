@@ -67,6 +67,11 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--val-settings", default=None,
                         help="SAMPLING:NOISE,...: validation settings (default "
                              "poisson:0.015,scanline:0.0025)")
+    parser.add_argument("--norm-batches", type=int, default=None,
+                        help="before every validation, re-estimate the BatchNorm statistics "
+                             "as the mean over this many training batches (default 32, 0 "
+                             "with --freeze-norm; 0: training's running averages, as runs "
+                             "before v0.8)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -118,6 +123,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     for item in [*args.meshes, *(args.val or [])]:
         if not Path(item).exists():
             raise ValueError(f"{item}: training source does not exist")
+    if args.norm_batches is not None and args.norm_batches < 0:
+        raise ValueError(f"--norm-batches must be >= 0, got {args.norm_batches}")
     import torch
 
     from ipfn_fast.nn import config_from_preset
@@ -152,6 +159,8 @@ def run_from_args(args: argparse.Namespace) -> int:
                                loss=args.loss, loss_balance=args.loss_balance,
                                balance_floor=args.balance_floor,
                                freeze_norm=args.freeze_norm,
+                               norm_batches=(args.norm_batches if args.norm_batches is not None
+                                             else 0 if args.freeze_norm else 32),
                                val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,

@@ -56,6 +56,10 @@ class TrainConfig:
         val_settings: ``(sampling, noise)`` pairs of the validation clouds; the validation
             score is the mean over clouds and settings of CD(filtered) / CD(noisy).
         val_points: size of the validation clouds.
+        norm_batches: before every validation (and so in every ``best`` weights file),
+            the BatchNorm running statistics are re-estimated as the plain mean over this
+            many fixed training batches (:func:`ipfn_fast.train.trainer.recalibrate_norm`);
+            0 keeps training's running averages (momentum 0.1). Not with ``freeze_norm``.
         seed: seed of the whole data stream and of the weight initialisation.
     """
 
@@ -83,6 +87,7 @@ class TrainConfig:
     snapshot_every: int = 0
     val_settings: tuple[tuple[str, float], ...] = (("poisson", 0.015), ("scanline", 0.0025))
     val_points: int = 10000
+    norm_batches: int = 0
     plateau_patience: int = 10
     plateau_factor: float = 0.5
     min_lr: float = 1e-7
@@ -98,6 +103,11 @@ class TrainConfig:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, "
                              f"got {self.precision!r}")
+        if not (isinstance(self.norm_batches, int) and self.norm_batches >= 0):
+            raise ValueError(f"norm_batches must be an integer >= 0, got {self.norm_batches!r}")
+        if self.norm_batches and self.freeze_norm:
+            raise ValueError("norm_batches re-estimates the BatchNorm statistics that "
+                             "freeze_norm keeps fixed: use one or the other")
         if self.patch_size < 2 or self.batch_size < 1:
             raise ValueError("patch_size must be >= 2 and batch_size >= 1")
         for name in ("sigma_range", "low_sigma_range", "scale_range"):

@@ -25,7 +25,51 @@ from ipfn_fast.train.config import TrainConfig
 from ipfn_fast.train.data import RNG_TARGET, RNG_VAL, CloudBank, PatchSampler, rng_for
 from ipfn_fast.train.loss import adaptive_loss, noise_balance
 
-__all__ = ["Trainer", "bf16_supported", "resolve_precision"]
+__all__ = ["NORM_BATCH_BASE", "Trainer", "bf16_supported", "recalibrate_norm", "resolve_precision"]
+
+#: Batch index of the first BatchNorm calibration batch (:func:`recalibrate_norm`): far
+#: beyond any run's steps, so calibration batches are never trained on.
+NORM_BATCH_BASE = 1 << 40
+
+
+def recalibrate_norm(model: torch.nn.Module, sampler: PatchSampler, batches: int,
+                     autocast=contextlib.nullcontext, device=None) -> None:
+    """Precise BatchNorm: set every BatchNorm's running mean and variance to the plain
+    average of its batch statistics over ``batches`` fixed training batches.
+
+    Training keeps running averages with momentum 0.1, i.e. mostly of the last ~10 batches
+    of 8 patches, taken while the weights moved; the network that inference runs is then
+    normalised by noisy statistics (measured on run v8_medium at step 825: validation score
+    0.809 with them, 0.698 after 64 batches of this). The batches are
+    ``sampler.batch(NORM_BATCH_BASE + i * stride)``, the stride giving every batch fresh
+    noisy instances, so every call sees the same batches; forward only, in ``autocast()``.
+
+    Args:
+        model: the network; its BatchNorm buffers are replaced, its weights untouched.
+        sampler: the run's data (a separate :class:`PatchSampler`, so the training stream's
+            cached instances stay).
+        batches: how many batches (0: nothing is done).
+    """
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not norms or batches <= 0:
+        return
+    cfg = sampler.config
+    stride = max(1, -(-cfg.streams * cfg.patches_per_cloud // cfg.batch_size))
+    was_training = model.training
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # a cumulative average
+    model.train()
+    try:
+        with torch.no_grad(), autocast():
+            for i in range(batches):
+                noisy = sampler.batch(NORM_BATCH_BASE + i * stride)[0]
+                model(noisy.to(device) if device is not None else noisy)
+    finally:
+        for m, momentum in zip(norms, momenta):
+            m.momentum = momentum
+        model.train(was_training)
 
 
 def validation_score(model, val_banks: dict, settings, seed: int,
@@ -105,6 +149,7 @@ class Trainer:
         self.train_seconds = 0.0
         self.best_val = math.inf
         self.init_from: str | None = None
+        self._norm_sampler: PatchSampler | None = None
 
     def _autocast(self):
         if self.autocast_dtype == torch.float32:
@@ -134,7 +179,14 @@ class Trainer:
         return float(loss.detach()), per_module
 
     def validate(self) -> tuple[float, dict[str, float]]:
-        """:func:`validation_score` of the model on this run's settings and clouds."""
+        """:func:`validation_score` of the model on this run's settings and clouds, after
+        :func:`recalibrate_norm` when ``norm_batches`` is set."""
+        if self.config.norm_batches:
+            if self._norm_sampler is None:
+                self._norm_sampler = PatchSampler(self.sampler.bank, self.config,
+                                                  self.model_config.patch_radius)
+            recalibrate_norm(self.model, self._norm_sampler, self.config.norm_batches,
+                             self._autocast, self.device)
         self.model.eval()
         return validation_score(self.model, self.val_banks, self.config.val_settings,
                                 self.config.seed, self.device)
