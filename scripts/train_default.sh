@@ -38,13 +38,14 @@
 # 1300, --set-lr 2e-5 at step 408) and flattened by step 1800; closed, log committed.
 # v0.8: run v8_medium, the medium preset with k = 16 from scratch (identity start) on the
 # broadened samplings with noise 0.5-2.5 % and the paper's loss, BatchNorm statistics
-# re-estimated on 32 batches before every validation (--norm-batches, the default from
-# step 876 on; the running averages before), lr 5e-4, --set-lr 2.5e-4 at step 1240;
-# resume with:
+# re-estimated on 32 batches before every validation (--norm-batches' default). Its first
+# attempt (bf16, 1700 steps, best 0.614 at step 1500) was lost with its machine before its
+# checkpoint was committed (its numbers are in the model card); restarted 2026-12-18 on a
+# CPU without bf16 (float32, auto), with --ema 0.995 from step 41 on. Resume with:
 #   RUN_DIR=runs/v8_medium PRESET=medium LR=5e-4 LOSS_BALANCE=none VAL_EVERY=100 PATIENCE=3 \
 #     scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 --low-share 0 \
 #     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
-#     --steps 40000
+#     --steps 40000 --ema 0.995
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

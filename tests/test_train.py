@@ -345,6 +345,73 @@ def test_validation_with_norm_batches_leaves_the_training_stream_alone(tiny_mesh
         T.TrainConfig(norm_batches=4, freeze_norm=True)
 
 
+def test_moving_average_of_the_weights(tiny_mesh, tmp_path):
+    """ema_decay keeps ema = d * ema + (1 - d) * weights with the warm-up d; validations and
+    exports see the average, training the raw weights, and a checkpoint resumes both."""
+    torch.set_num_threads(1)
+    decay = 0.2
+    a = _trainer(tiny_mesh, tmp_path / "a", identity_start=False, ema_decay=decay)
+    params = dict(a.model.named_parameters())
+    hand = {n: p.detach().clone() for n, p in params.items()}
+    for n in range(4):
+        a.train_step()
+        d = min(decay, (1 + n) / (10 + n))  # 0.1, 0.18 (the warm-up), then 0.2, 0.2
+        for name, p in params.items():
+            hand[name] = d * hand[name] + (1 - d) * p.detach()
+    assert a.ema_steps == 4
+    for name in params:
+        torch.testing.assert_close(a.ema[name], hand[name], rtol=1e-6, atol=1e-7)
+    raw = {n: p.detach().clone() for n, p in params.items()}
+    assert not all(torch.equal(raw[n], hand[n]) for n in params)
+    with a.evaluation_weights() as model:
+        assert not model.training
+        for name, p in model.named_parameters():
+            assert torch.equal(p, a.ema[name]), name
+    for name, p in params.items():
+        assert torch.equal(p, raw[name]), name  # the raw weights are back
+    a.export(tmp_path / "w.safetensors")
+    import ipfn_fast
+
+    exported = dict(ipfn_fast.load_model(tmp_path / "w.safetensors").named_parameters())
+    assert all(torch.equal(exported[n], a.ema[n]) for n in params)
+    # Resume: the average and its step count come back, and go on the same way.
+    a.save()
+    later = a.train_step()[0]
+    b = _trainer(tiny_mesh, tmp_path / "a", identity_start=False, ema_decay=decay)
+    assert b.load() and b.ema_steps == 4
+    assert b.train_step()[0] == later
+    assert all(torch.equal(a.ema[n], b.ema[n]) for n in params)
+    # A run that adds the average on resume starts it at the resumed weights.
+    c = _trainer(tiny_mesh, tmp_path / "c", identity_start=False)
+    c.train_step()
+    c.save()
+    assert c.ema is None
+    d = _trainer(tiny_mesh, tmp_path / "c", identity_start=False, ema_decay=decay)
+    assert d.load() and d.ema_steps == 0
+    assert all(torch.equal(d.ema[n], p) for n, p in c.model.named_parameters())
+    with pytest.raises(ValueError, match="ema_decay"):
+        T.TrainConfig(ema_decay=1.0)
+
+
+def test_log_gains_the_columns_of_an_option_added_on_resume(tmp_path):
+    from ipfn_fast.train.trainer import _open_log
+
+    path = tmp_path / "log.csv"
+    log, writer = _open_log(path, ["step", "val_score"])
+    writer.writerow({"step": 1, "val_score": 0.5})
+    log.close()
+    log, writer = _open_log(path, ["step", "val_score", "val_score_raw"])
+    writer.writerow({"step": 2, "val_score": 0.4, "val_score_raw": 0.45})
+    log.close()
+    assert path.read_text().splitlines() == ["step,val_score,val_score_raw", "1,0.5,",
+                                             "2,0.4,0.45"]
+    log, writer = _open_log(path, ["step", "val_score"])  # and dropped again: left empty
+    writer.writerow({"step": 3, "val_score": 0.3})
+    log.close()
+    assert path.read_text().splitlines()[-1] == "3,0.3,"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
+
+
 def test_precision_choice():
     cpu = torch.device("cpu")
     assert T.resolve_precision("float32", cpu) == torch.float32
@@ -522,8 +589,19 @@ def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
 
     model = ipfn_fast.load_model(weights)
     assert model.config == config_from_preset("lite")
+    # A moving average added on resume: validated beside the raw weights from then on.
+    assert cli.main(["train", "--meshes", str(tiny_mesh), "--val", str(val_mesh), "--out",
+                     str(out), "--preset", "lite", "--resolutions", "400", "--patch-size", "64",
+                     "--batch-size", "2", "--steps", "4", "--val-every", "2", "--threads", "1",
+                     "--val-points", "600", "--samplings", "poisson,scanline",
+                     "--precision", "float32", "--ema", "0.9", "--no-progress"]) == 0
+    rows = [r.split(",") for r in (out / "log.csv").read_text().strip().splitlines()]
+    assert rows[0][-1] == "val_score_raw" and rows[1][-1] == ""
+    assert rows[-1][0] == "4" and float(rows[-1][-1]) > 0 and float(rows[-1][-4]) > 0
     # A user error is one line and exit status 2, like every other command.
     capsys.readouterr()
     assert cli.main(["train", "--meshes", str(tmp_path / "missing"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "missing" in err
+    assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(out), "--ema", "1"]) == 2
+    assert "--ema" in capsys.readouterr().err

@@ -72,6 +72,11 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
                              "as the mean over this many training batches (default 32, 0 "
                              "with --freeze-norm; 0: training's running averages, as runs "
                              "before v0.8)")
+    parser.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                        help="keep a moving average of the weights with this decay (e.g. "
+                             "0.995); validations, best.safetensors and --export are of it, "
+                             "and log.csv gains val_score_raw, the raw weights' score "
+                             "(default 0: none; may be added on resume)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -125,6 +130,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             raise ValueError(f"{item}: training source does not exist")
     if args.norm_batches is not None and args.norm_batches < 0:
         raise ValueError(f"--norm-batches must be >= 0, got {args.norm_batches}")
+    if not 0.0 <= args.ema < 1.0:
+        raise ValueError(f"--ema must be in [0, 1), got {args.ema}")
     import torch
 
     from ipfn_fast.nn import config_from_preset
@@ -161,7 +168,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                                freeze_norm=args.freeze_norm,
                                norm_batches=(args.norm_batches if args.norm_batches is not None
                                              else 0 if args.freeze_norm else 32),
-                               val_every=args.val_every,
+                               ema_decay=args.ema, val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})

@@ -60,6 +60,12 @@ class TrainConfig:
             the BatchNorm running statistics are re-estimated as the plain mean over this
             many fixed training batches (:func:`ipfn_fast.train.trainer.recalibrate_norm`);
             0 keeps training's running averages (momentum 0.1). Not with ``freeze_norm``.
+        ema_decay: when > 0, an exponential moving average of the weights is kept
+            (``ema = d * ema + (1 - d) * weights`` after every step, with
+            ``d = min(ema_decay, (1 + n) / (10 + n))`` after n averaged steps, so the average
+            forgets its start quickly); validations, ``best`` and exports are of the average
+            (with its own BatchNorm statistics, ``norm_batches``), training of the raw
+            weights. 0: no average (runs before v0.8).
         seed: seed of the whole data stream and of the weight initialisation.
     """
 
@@ -88,6 +94,7 @@ class TrainConfig:
     val_settings: tuple[tuple[str, float], ...] = (("poisson", 0.015), ("scanline", 0.0025))
     val_points: int = 10000
     norm_batches: int = 0
+    ema_decay: float = 0.0
     plateau_patience: int = 10
     plateau_factor: float = 0.5
     min_lr: float = 1e-7
@@ -105,6 +112,8 @@ class TrainConfig:
                              f"got {self.precision!r}")
         if not (isinstance(self.norm_batches, int) and self.norm_batches >= 0):
             raise ValueError(f"norm_batches must be an integer >= 0, got {self.norm_batches!r}")
+        if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.norm_batches and self.freeze_norm:
             raise ValueError("norm_batches re-estimates the BatchNorm statistics that "
                              "freeze_norm keeps fixed: use one or the other")

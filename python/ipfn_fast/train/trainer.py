@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import os
 import signal
 import threading
 import time
@@ -150,6 +151,18 @@ class Trainer:
         self.best_val = math.inf
         self.init_from: str | None = None
         self._norm_sampler: PatchSampler | None = None
+        #: float32 moving average of the parameters by name (``ema_decay``), else None
+        self.ema: dict[str, torch.Tensor] | None = None
+        self.ema_steps = 0
+        self._reset_ema()
+
+    def _reset_ema(self) -> None:
+        """Start the moving average at the current weights (a new, resumed-without-one or
+        warm-started run)."""
+        if not self.config.ema_decay:
+            return
+        self.ema = {n: p.detach().float().clone() for n, p in self.model.named_parameters()}
+        self.ema_steps = 0
 
     def _autocast(self):
         if self.autocast_dtype == torch.float32:
@@ -175,21 +188,51 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.ema is not None:
+            d = min(self.config.ema_decay, (1 + self.ema_steps) / (10 + self.ema_steps))
+            with torch.no_grad():
+                for name, p in self.model.named_parameters():
+                    self.ema[name].lerp_(p.detach().float(), 1.0 - d)
+            self.ema_steps += 1
         self.step += 1
         return float(loss.detach()), per_module
 
-    def validate(self) -> tuple[float, dict[str, float]]:
-        """:func:`validation_score` of the model on this run's settings and clouds, after
-        :func:`recalibrate_norm` when ``norm_batches`` is set."""
-        if self.config.norm_batches:
-            if self._norm_sampler is None:
-                self._norm_sampler = PatchSampler(self.sampler.bank, self.config,
-                                                  self.model_config.patch_radius)
-            recalibrate_norm(self.model, self._norm_sampler, self.config.norm_batches,
-                             self._autocast, self.device)
-        self.model.eval()
-        return validation_score(self.model, self.val_banks, self.config.val_settings,
-                                self.config.seed, self.device)
+    @contextlib.contextmanager
+    def evaluation_weights(self, average: bool = True):
+        """Within the block the model holds the weights that validations, ``best`` and
+        exports are of, in eval mode: the moving average when ``ema_decay`` is set (and
+        ``average``), the raw weights back after the block; with BatchNorm statistics
+        re-estimated for them (:func:`recalibrate_norm`) when ``norm_batches`` is set.
+        Those statistics stay after the block: training normalises by batch statistics."""
+        params = dict(self.model.named_parameters())
+        raw = None
+        if average and self.ema is not None:
+            with torch.no_grad():
+                raw = {n: p.detach().clone() for n, p in params.items()}
+                for n, p in params.items():
+                    p.copy_(self.ema[n])
+        try:
+            if self.config.norm_batches:
+                if self._norm_sampler is None:
+                    self._norm_sampler = PatchSampler(self.sampler.bank, self.config,
+                                                      self.model_config.patch_radius)
+                recalibrate_norm(self.model, self._norm_sampler, self.config.norm_batches,
+                                 self._autocast, self.device)
+            self.model.eval()
+            yield self.model
+        finally:
+            if raw is not None:
+                with torch.no_grad():
+                    for n, p in params.items():
+                        p.copy_(raw[n])
+
+    def validate(self, average: bool = True) -> tuple[float, dict[str, float]]:
+        """:func:`validation_score` on this run's settings and clouds of the
+        :meth:`evaluation_weights` (``average=False``: of the raw weights, when a moving
+        average is kept)."""
+        with self.evaluation_weights(average) as model:
+            return validation_score(model, self.val_banks, self.config.val_settings,
+                                    self.config.seed, self.device)
 
     # -- checkpoints ---------------------------------------------------------------------
     def _meta(self, with_optimizer: bool) -> tuple[dict[str, torch.Tensor], dict]:
@@ -199,6 +242,8 @@ class Trainer:
         if with_optimizer:
             opt_tensors, opt_meta = flatten_optimizer(self.optimizer.state_dict())
             tensors.update(opt_tensors)
+            if self.ema is not None:
+                tensors.update({f"ema.{k}": v.cpu().contiguous() for k, v in self.ema.items()})
         meta = {
             "model_config": self.model_config.to_dict(),
             "train_config": self.config.to_dict(),
@@ -209,13 +254,15 @@ class Trainer:
             "optimizer": opt_meta,
             "scheduler": self.scheduler.state_dict(),
             "init_from": self.init_from,
+            "ema_steps": self.ema_steps if with_optimizer and self.ema is not None else None,
             # All randomness of the run is drawn from seeded numpy generators.
         }
         return tensors, meta
 
     def save(self, name: str = "checkpoint", model_only: bool = False) -> Path:
-        """Write ``run_dir/name.safetensors`` atomically (one file); ``model_only`` leaves
-        out the optimiser (a snapshot: exportable, not resumable)."""
+        """Write ``run_dir/name.safetensors`` atomically (one file) of the weights the model
+        holds now (the raw ones outside :meth:`evaluation_weights`); ``model_only`` leaves
+        out the optimiser and the moving average (a snapshot: exportable, not resumable)."""
         tensors, meta = self._meta(with_optimizer=not model_only)
         return write_checkpoint(self.run_dir / f"{name}.safetensors", tensors, meta)
 
@@ -239,6 +286,11 @@ class Trainer:
         self.train_seconds = float(meta["train_seconds"])
         self.best_val = float(meta["best_val"])
         self.init_from = meta.get("init_from")
+        ema = {k[4:]: v.float() for k, v in tensors.items() if k.startswith("ema.")}
+        if self.config.ema_decay and ema:
+            self.ema, self.ema_steps = ema, int(meta.get("ema_steps") or 0)
+        else:  # a run that adds the average on resume starts it at the resumed weights
+            self._reset_ema()
         return True
 
     def init_weights_from(self, weights: str | Path, widen: bool = False) -> None:
@@ -277,6 +329,7 @@ class Trainer:
             source = widen_model(source, self.model_config, seed=self.config.seed)
         self.model.load_state_dict(source.state_dict())
         self.init_from = str(weights) + (" (widened)" if mine != theirs else "")
+        self._reset_ema()
 
     def set_lr(self, lr: float) -> None:
         """Set the learning rate by hand (a manual step of the schedule, e.g. on resume).
@@ -290,7 +343,7 @@ class Trainer:
         self.scheduler._last_lr = [float(lr)] * len(self.optimizer.param_groups)
 
     def export(self, path: str | Path, extra: dict | None = None) -> None:
-        """Write the model alone (eval weights) with :func:`ipfn_fast.save_model`."""
+        """Write the :meth:`evaluation_weights` alone with :func:`ipfn_fast.save_model`."""
         from ipfn_fast.weights import save_model
 
         facts = {
@@ -303,22 +356,23 @@ class Trainer:
             "init_from": self.init_from,
         }
         facts.update(extra or {})
-        save_model(self.model, path, training=facts)
+        if self.ema is not None:
+            facts["ema"] = {"decay": self.config.ema_decay, "steps": self.ema_steps}
+        with self.evaluation_weights() as model:
+            save_model(model, path, training=facts)
 
     # -- the loop --------------------------------------------------------------------------
     def run(self, max_steps: int, max_seconds: float | None = None, progress: bool = True,
             log_every: int = 10) -> None:
         """Train until ``max_steps`` total steps or ``max_seconds`` of this call; validate and
         checkpoint every ``val_every`` steps and at the end."""
-        log_path = self.run_dir / "log.csv"
-        new_log = not log_path.exists()
         settings = [f"{s}@{n:g}" for s, n in self.config.val_settings]
-        log = open(log_path, "a", newline="")  # noqa: SIM115 - closed in the finally below
-        writer = csv.writer(log)
-        if new_log:
-            writer.writerow(["step", "samples_seen", "train_seconds", "lr", "loss",
-                             *[f"loss_t{t + 1}" for t in range(self.model_config.num_modules)],
-                             "val_score", *[f"val_cd_{s}" for s in settings]])
+        losses = [f"loss_t{t + 1}" for t in range(self.model_config.num_modules)]
+        columns = ["step", "samples_seen", "train_seconds", "lr", "loss", *losses,
+                   "val_score", *[f"val_cd_{s}" for s in settings]]
+        if self.ema is not None:
+            columns.append("val_score_raw")  # the raw weights' score beside the average's
+        log, writer = _open_log(self.run_dir / "log.csv", columns)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -343,24 +397,33 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{running:.3e}", lr=self.optimizer.param_groups[0]["lr"])
-                val, per_setting = "", {}
+                val, per_setting, raw_val = "", {}, ""
                 if self.step % self.config.val_every == 0:
-                    score, per_setting = self.validate()
-                    if not math.isnan(score):
-                        self.scheduler.step(score)
-                        if score < self.best_val:
-                            self.best_val = score
-                            self.save("best", model_only=True)
+                    if self.ema is not None:
+                        raw_val = self.validate(average=False)[0]
+                    with self.evaluation_weights() as model:
+                        score, per_setting = validation_score(
+                            model, self.val_banks, self.config.val_settings, self.config.seed,
+                            self.device)
+                        if not math.isnan(score):
+                            self.scheduler.step(score)
+                            if score < self.best_val:
+                                self.best_val = score
+                                self.save("best", model_only=True)
                     val = score
                 if self.step % self.config.val_every == 0 or self.step % self.config.checkpoint_every == 0:
                     self.save()
                 if self.config.snapshot_every and self.step % self.config.snapshot_every == 0:
                     self.save(f"snapshots/step_{self.step:06d}", model_only=True)
                 if self.step % log_every == 0 or val != "":
-                    writer.writerow([self.step, self.step * self.config.batch_size,
-                                     round(self.train_seconds, 2),
-                                     self.optimizer.param_groups[0]["lr"], loss, *per_module, val,
-                                     *[per_setting.get(s, "") for s in settings]])
+                    row = {"step": self.step, "samples_seen": self.step * self.config.batch_size,
+                           "train_seconds": round(self.train_seconds, 2),
+                           "lr": self.optimizer.param_groups[0]["lr"], "loss": loss,
+                           **dict(zip(losses, per_module)), "val_score": val,
+                           **{f"val_cd_{s}": per_setting.get(s, "") for s in settings}}
+                    if self.ema is not None:
+                        row["val_score_raw"] = raw_val
+                    writer.writerow(row)
                     log.flush()
         finally:
             if previous_handler is not None:
@@ -369,3 +432,28 @@ class Trainer:
                 bar.close()
             self.save()
             log.close()
+
+
+def _open_log(path: Path, columns: list[str]):
+    """Open a run's ``log.csv`` for appending rows of ``columns`` (a file object and a
+    :class:`csv.DictWriter`). A resumed run that logs columns the file lacks (an option added
+    on resume) first rewrites the file once, atomically, with them added at the end and left
+    empty in the earlier rows; columns the file has and this run does not log stay empty."""
+    header = list(columns)
+    if path.exists():
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+        old = rows[0] if rows else []
+        header = old + [c for c in columns if c not in old]
+        if header != old:
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(header)
+                writer.writerows(r + [""] * (len(header) - len(r)) for r in rows[1:])
+            os.replace(tmp, path)
+    log = open(path, "a", newline="")  # noqa: SIM115 - the caller closes it
+    writer = csv.DictWriter(log, fieldnames=header, restval="")
+    if not path.stat().st_size:
+        writer.writeheader()
+    return log, writer
