@@ -7,7 +7,8 @@ Reads a run's ``log.csv`` (``ipfn_fast.train``) and prints a markdown table with
 per validation: step, hours of training-step time (``train_seconds``: the wall time of the
 optimiser steps on the cores the run had, validation excluded), and the validation value:
 ``val_score`` (mean CD(filtered) / CD(noisy) over the run's settings; lower is better) or,
-in logs of version 0.1, ``val_cd`` (x 1e5). The last line says whether the curve has
+in logs of version 0.1, ``val_cd`` (x 1e5); runs with a moving average of the weights
+(``--ema``) also get the raw weights' score (``val_score_raw``). The last line says whether the curve has
 flattened: no gain over the last fifth of the steps.
 """
 
@@ -35,10 +36,14 @@ def main() -> int:
               for r in rows if r.get(column)]
     if not points:
         raise SystemExit(f"{args.log}: no validation rows")
+    raw = {int(r["step"]): float(r["val_score_raw"]) for r in rows
+           if r.get(column) and r.get("val_score_raw")}
     label = "validation CD x 1e5" if column == "val_cd" else "validation score"
-    print(f"| step | hours | {label} |\n|---|---|---|")
+    extra = (" raw weights |", "---|") if raw else ("", "")
+    print(f"| step | hours | {label} |{extra[0]}\n|---|---|---|{extra[1]}")
     for step, hours, value in points:
-        print(f"| {step} | {hours:.2f} | {value:.3f} |")
+        cell = (f" {raw[step]:.3f} |" if step in raw else " |") if raw else ""
+        print(f"| {step} | {hours:.2f} | {value:.3f} |{cell}")
     last_step = points[-1][0]
     cut = last_step - last_step / 5
     before = min((v for s, _, v in points if s <= cut), default=None)
