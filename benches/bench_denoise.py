@@ -167,6 +167,8 @@ def main() -> int:
         else:  # random weights: "medium" or "medium:k=16"
             name, _, k = preset.partition(":k=")
             torch.manual_seed(0)
+            if k and not k.isdigit():
+                raise SystemExit(f"--presets: {preset!r}: k must be a whole number")
             overrides = {"k": int(k)} if k else {}
             model = IterativePFN(config_from_preset(name, **overrides)).eval().fuse()
             config = model.config

@@ -50,6 +50,19 @@ def _weights_file(path: str) -> str:
         return str(export_checkpoint(path, out))
 
 
+def _named_weights(text: str, flag: str) -> dict[str, str]:
+    """``NAME=WEIGHTS,...`` of ``flag`` as {name: loadable weights file}."""
+    out = {}
+    for item in (i.strip() for i in text.split(",")):
+        if not item:
+            continue
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"{flag}: expected NAME=WEIGHTS, got {item!r}")
+        out[name] = _weights_file(path)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default="v0.1=default",
@@ -73,10 +86,8 @@ def main() -> None:
     args = parser.parse_args()
     weights = dict(item.split("=", 1) for item in args.weights.split(",") if item.strip())
     caps = [float(c) for c in args.caps.split(",") if c.strip()]
-    candidates = {name: _weights_file(path) for name, path in
-                  (item.split("=", 1) for item in args.policy_lownoise.split(",") if item.strip())}
-    defaults = {name: _weights_file(path) for name, path in
-                (item.split("=", 1) for item in args.policy_default.split(",") if item.strip())}
+    candidates = _named_weights(args.policy_lownoise, "--policy-lownoise")
+    defaults = _named_weights(args.policy_default, "--policy-default")
     names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates),
              *(f"policy {n}" for n in defaults)] + [
         f"{w}{suffix}" for w in weights

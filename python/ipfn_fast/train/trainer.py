@@ -231,8 +231,11 @@ class Trainer:
         :meth:`evaluation_weights` (``average=False``: of the raw weights, when a moving
         average is kept)."""
         with self.evaluation_weights(average) as model:
-            return validation_score(model, self.val_banks, self.config.val_settings,
-                                    self.config.seed, self.device)
+            return self._score(model)
+
+    def _score(self, model) -> tuple[float, dict[str, float]]:
+        return validation_score(model, self.val_banks, self.config.val_settings,
+                                self.config.seed, self.device)
 
     # -- checkpoints ---------------------------------------------------------------------
     def _meta(self, with_optimizer: bool) -> tuple[dict[str, torch.Tensor], dict]:
@@ -401,10 +404,8 @@ class Trainer:
                 if self.step % self.config.val_every == 0:
                     if self.ema is not None:
                         raw_val = self.validate(average=False)[0]
-                    with self.evaluation_weights() as model:
-                        score, per_setting = validation_score(
-                            model, self.val_banks, self.config.val_settings, self.config.seed,
-                            self.device)
+                    with self.evaluation_weights() as model:  # best is written of these
+                        score, per_setting = self._score(model)
                         if not math.isnan(score):
                             self.scheduler.step(score)
                             if score < self.best_val:
