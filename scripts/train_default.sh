@@ -41,11 +41,13 @@
 # re-estimated on 32 batches before every validation (--norm-batches' default). Its first
 # attempt (bf16, 1700 steps, best 0.614 at step 1500) was lost with its machine before its
 # checkpoint was committed (its numbers are in the model card); restarted 2026-12-18 on a
-# CPU without bf16 (float32, auto), with --ema 0.995 from step 41 on. Resume with:
+# CPU without bf16 (float32, auto), with --ema 0.995 from step 41 on, the raw weights
+# scored at every validation up to step 1100 and at every fifth from step 1121 on
+# (--raw-every 5, saving ~1.5 min per validation). Resume with:
 #   RUN_DIR=runs/v8_medium PRESET=medium LR=5e-4 LOSS_BALANCE=none VAL_EVERY=100 PATIENCE=3 \
 #     scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 --low-share 0 \
 #     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
-#     --steps 40000 --ema 0.995
+#     --steps 40000 --ema 0.995 --raw-every 5
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

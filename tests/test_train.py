@@ -598,6 +598,17 @@ def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
     rows = [r.split(",") for r in (out / "log.csv").read_text().strip().splitlines()]
     assert rows[0][-1] == "val_score_raw" and rows[1][-1] == ""
     assert rows[-1][0] == "4" and float(rows[-1][-1]) > 0 and float(rows[-1][-4]) > 0
+    # --raw-every 2: the raw weights are scored at every second validation only.
+    assert cli.main(["train", "--meshes", str(tiny_mesh), "--val", str(val_mesh), "--out",
+                     str(out), "--preset", "lite", "--resolutions", "400", "--patch-size", "64",
+                     "--batch-size", "2", "--steps", "8", "--val-every", "2", "--threads", "1",
+                     "--val-points", "600", "--samplings", "poisson,scanline",
+                     "--precision", "float32", "--ema", "0.9", "--raw-every", "2",
+                     "--no-progress"]) == 0
+    rows = [r.split(",") for r in (out / "log.csv").read_text().strip().splitlines()]
+    by_step = {r[0]: r for r in rows[1:]}
+    assert by_step["6"][-1] == "" and float(by_step["6"][-4]) > 0  # validation 3: average only
+    assert float(by_step["8"][-1]) > 0  # validation 4: both
     # A user error is one line and exit status 2, like every other command.
     capsys.readouterr()
     assert cli.main(["train", "--meshes", str(tmp_path / "missing"), "--out", str(out)]) == 2
@@ -605,3 +616,8 @@ def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
     assert err.count("\n") == 1 and "missing" in err
     assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(out), "--ema", "1"]) == 2
     assert "--ema" in capsys.readouterr().err
+    assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(out),
+                     "--raw-every", "-1"]) == 2
+    assert "--raw-every" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="raw_val_every"):
+        T.TrainConfig(raw_val_every=-1)

@@ -77,6 +77,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
                              "0.995); validations, best.safetensors and --export are of it, "
                              "and log.csv gains val_score_raw, the raw weights' score "
                              "(default 0: none; may be added on resume)")
+    parser.add_argument("--raw-every", type=int, default=1, metavar="K",
+                        help="with --ema, score the raw weights too at every K-th validation "
+                             "(default 1; 0: never; each costs a second validation)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -132,6 +135,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise ValueError(f"--norm-batches must be >= 0, got {args.norm_batches}")
     if not 0.0 <= args.ema < 1.0:
         raise ValueError(f"--ema must be in [0, 1), got {args.ema}")
+    if args.raw_every < 0:
+        raise ValueError(f"--raw-every must be >= 0, got {args.raw_every}")
     import torch
 
     from ipfn_fast.nn import config_from_preset
@@ -168,7 +173,8 @@ def run_from_args(args: argparse.Namespace) -> int:
                                freeze_norm=args.freeze_norm,
                                norm_batches=(args.norm_batches if args.norm_batches is not None
                                              else 0 if args.freeze_norm else 32),
-                               ema_decay=args.ema, val_every=args.val_every,
+                               ema_decay=args.ema, raw_val_every=args.raw_every,
+                               val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})

@@ -66,6 +66,9 @@ class TrainConfig:
             forgets its start quickly); validations, ``best`` and exports are of the average
             (with its own BatchNorm statistics, ``norm_batches``), training of the raw
             weights. 0: no average (runs before v0.8).
+        raw_val_every: with ``ema_decay``, the raw weights are also scored (``log.csv``'s
+            ``val_score_raw``) at every this-many-th validation; 0: never. Each costs a
+            second BatchNorm re-estimate and validation (~1.5 min on a 2-core CPU).
         seed: seed of the whole data stream and of the weight initialisation.
     """
 
@@ -95,6 +98,7 @@ class TrainConfig:
     val_points: int = 10000
     norm_batches: int = 0
     ema_decay: float = 0.0
+    raw_val_every: int = 1
     plateau_patience: int = 10
     plateau_factor: float = 0.5
     min_lr: float = 1e-7
@@ -114,6 +118,8 @@ class TrainConfig:
             raise ValueError(f"norm_batches must be an integer >= 0, got {self.norm_batches!r}")
         if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if not (isinstance(self.raw_val_every, int) and self.raw_val_every >= 0):
+            raise ValueError(f"raw_val_every must be an integer >= 0, got {self.raw_val_every!r}")
         if self.norm_batches and self.freeze_norm:
             raise ValueError("norm_batches re-estimates the BatchNorm statistics that "
                              "freeze_norm keeps fixed: use one or the other")

@@ -402,7 +402,9 @@ class Trainer:
                     bar.set_postfix(loss=f"{running:.3e}", lr=self.optimizer.param_groups[0]["lr"])
                 val, per_setting, raw_val = "", {}, ""
                 if self.step % self.config.val_every == 0:
-                    if self.ema is not None:
+                    every = self.config.raw_val_every
+                    if (self.ema is not None and every
+                            and (self.step // self.config.val_every) % every == 0):
                         raw_val = self.validate(average=False)[0]
                     with self.evaluation_weights() as model:  # best is written of these
                         score, per_setting = self._score(model)
