@@ -8,7 +8,9 @@ per validation: step, hours of training-step time (``train_seconds``: the wall t
 optimiser steps on the cores the run had, validation excluded), and the validation value:
 ``val_score`` (mean CD(filtered) / CD(noisy) over the run's settings; lower is better) or,
 in logs of version 0.1, ``val_cd`` (x 1e5); runs with a moving average of the weights
-(``--ema``) also get the raw weights' score (``val_score_raw``). The last line says whether the curve has
+(``--ema``) also get the raw weights' score (``val_score_raw``). ``--detail`` adds the
+learning rate and each validation setting's mean CD (x 1e5, the ``val_cd_*`` columns, in
+the log's order), the model card's tables. The last line says whether the curve has
 flattened: no gain over the last fifth of the steps.
 """
 
@@ -22,6 +24,8 @@ import sys
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("log", help="a run's log.csv, or - for standard input")
+    parser.add_argument("--detail", action="store_true",
+                        help="also print the learning rate and each setting's CD x 1e5")
     args = parser.parse_args()
     source = sys.stdin if args.log == "-" else open(args.log, newline="")  # noqa: SIM115
     with source:
@@ -40,10 +44,20 @@ def main() -> int:
            if r.get(column) and r.get("val_score_raw")}
     label = "validation CD x 1e5" if column == "val_cd" else "validation score"
     extra = (" raw weights |", "---|") if raw else ("", "")
-    print(f"| step | hours | {label} |{extra[0]}\n|---|---|---|{extra[1]}")
+    settings = [c for c in rows[0] if c.startswith("val_cd_")] if args.detail else []
+    lr_head = (" lr |", "---|") if args.detail else ("", "")
+    cd_head = ((f" CD x 1e-5 ({' / '.join(c[len('val_cd_'):] for c in settings)}) |", "---|")
+               if settings else ("", ""))
+    print(f"| step | hours |{lr_head[0]} {label} |{extra[0]}{cd_head[0]}\n"
+          f"|---|---|{lr_head[1]}---|{extra[1]}{cd_head[1]}")
+    by_step = {int(r["step"]): r for r in rows if r.get(column)}
     for step, hours, value in points:
         cell = (f" {raw[step]:.3f} |" if step in raw else " |") if raw else ""
-        print(f"| {step} | {hours:.2f} | {value:.3f} |{cell}")
+        row = by_step[step]
+        lr = f" {float(row['lr']):g} |" if args.detail else ""
+        cds = (" " + " / ".join(f"{float(row[c]) * 1e5:.2f}" if row.get(c) else "-"
+                                for c in settings) + " |") if settings else ""
+        print(f"| {step} | {hours:.2f} |{lr} {value:.3f} |{cell}{cds}")
     last_step = points[-1][0]
     cut = last_step - last_step / 5
     before = min((v for s, _, v in points if s <= cut), default=None)
