@@ -43,11 +43,21 @@
 # checkpoint was committed (its numbers are in the model card); restarted 2026-12-18 on a
 # CPU without bf16 (float32, auto), with --ema 0.995 from step 41 on, the raw weights
 # scored at every validation up to step 1100 and at every fifth from step 1121 on
-# (--raw-every 5, saving ~1.5 min per validation). Resume with:
+# (--raw-every 5, saving ~1.5 min per validation), --set-lr 2.5e-4 at step 1795. It ran with:
 #   RUN_DIR=runs/v8_medium PRESET=medium LR=5e-4 LOSS_BALANCE=none VAL_EVERY=100 PATIENCE=3 \
 #     scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 --low-share 0 \
 #     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
 #     --steps 40000 --ema 0.995 --raw-every 5
+# and flattened (best 0.618 at step 1500; 0.622 after step 1600): closed at step 2020, log
+# committed to 2020, checkpoint step 1103's (a resume would repeat steps 1104-2020).
+# v0.8, second session: v0.1 fine-tuned with the moving average and precise BatchNorm, on
+# the v8 data (runs/v9_lite_ft) and on the four samplings with v0.1's noise (0.5-2 %, no
+# range noise: runs/v9_lite_ft_v01noise); logs committed, no checkpoints:
+#   RUN_DIR=runs/v9_lite_ft PRESET=lite LR=3e-5 LOSS_BALANCE=none VAL_EVERY=100 PATIENCE=3 \
+#     INIT_FROM=python/ipfn_fast/weights/default.safetensors scripts/train_default.sh \
+#     --sigma-range 0.005,0.025 --low-share 0 --clean-share 0 \
+#     --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 --steps 20000 --ema 0.995
+#   (runs/v9_lite_ft_v01noise: the same with --sigma-range 0.005,0.02 --range-noise-share 0)
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
