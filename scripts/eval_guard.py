@@ -50,8 +50,9 @@ def _weights_file(path: str) -> str:
         return str(export_checkpoint(path, out))
 
 
-def _named_weights(text: str, flag: str) -> dict[str, str]:
-    """``NAME=WEIGHTS,...`` of ``flag`` as {name: loadable weights file}."""
+def _named(text: str, flag: str) -> dict[str, str]:
+    """``NAME=WEIGHTS,...`` of ``flag`` as {name: weights}, an error naming the flag if an
+    item is not of that form."""
     out = {}
     for item in (i.strip() for i in text.split(",")):
         if not item:
@@ -59,7 +60,7 @@ def _named_weights(text: str, flag: str) -> dict[str, str]:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise SystemExit(f"{flag}: expected NAME=WEIGHTS, got {item!r}")
-        out[name] = _weights_file(path)
+        out[name] = path
     return out
 
 
@@ -84,10 +85,12 @@ def main() -> None:
                         help="comma list of mesh names in --meshes (default: the 6 evaluation "
                              "meshes); 'train' = every other mesh of the folder, 'all' = all")
     args = parser.parse_args()
-    weights = dict(item.split("=", 1) for item in args.weights.split(",") if item.strip())
+    weights = _named(args.weights, "--weights")
     caps = [float(c) for c in args.caps.split(",") if c.strip()]
-    candidates = _named_weights(args.policy_lownoise, "--policy-lownoise")
-    defaults = _named_weights(args.policy_default, "--policy-default")
+    candidates = {n: _weights_file(w) for n, w in
+                  _named(args.policy_lownoise, "--policy-lownoise").items()}
+    defaults = {n: _weights_file(w) for n, w in
+                _named(args.policy_default, "--policy-default").items()}
     names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates),
              *(f"policy {n}" for n in defaults)] + [
         f"{w}{suffix}" for w in weights

@@ -36,28 +36,28 @@ def main() -> int:
     if column not in rows[0]:
         raise SystemExit(f"{args.log}: no val_score or val_cd column")
     scale = 1e5 if column == "val_cd" else 1.0
-    points = [(int(r["step"]), float(r["train_seconds"]) / 3600, float(r[column]) * scale)
-              for r in rows if r.get(column)]
-    if not points:
+    validated = [r for r in rows if r.get(column)]
+    if not validated:
         raise SystemExit(f"{args.log}: no validation rows")
-    raw = {int(r["step"]): float(r["val_score_raw"]) for r in rows
-           if r.get(column) and r.get("val_score_raw")}
-    label = "validation CD x 1e5" if column == "val_cd" else "validation score"
-    extra = (" raw weights |", "---|") if raw else ("", "")
+    points = [(int(r["step"]), float(r["train_seconds"]) / 3600, float(r[column]) * scale)
+              for r in validated]
+    has_raw = any(r.get("val_score_raw") for r in validated)
     settings = [c for c in rows[0] if c.startswith("val_cd_")] if args.detail else []
-    lr_head = (" lr |", "---|") if args.detail else ("", "")
-    cd_head = ((f" CD x 1e-5 ({' / '.join(c[len('val_cd_'):] for c in settings)}) |", "---|")
-               if settings else ("", ""))
-    print(f"| step | hours |{lr_head[0]} {label} |{extra[0]}{cd_head[0]}\n"
-          f"|---|---|{lr_head[1]}---|{extra[1]}{cd_head[1]}")
-    by_step = {int(r["step"]): r for r in rows if r.get(column)}
-    for step, hours, value in points:
-        cell = (f" {raw[step]:.3f} |" if step in raw else " |") if raw else ""
-        row = by_step[step]
-        lr = f" {float(row['lr']):g} |" if args.detail else ""
-        cds = (" " + " / ".join(f"{float(row[c]) * 1e5:.2f}" if row.get(c) else "-"
-                                for c in settings) + " |") if settings else ""
-        print(f"| {step} | {hours:.2f} |{lr} {value:.3f} |{cell}{cds}")
+    head = ["step", "hours", *(["lr"] if args.detail else []),
+            "validation CD x 1e5" if column == "val_cd" else "validation score",
+            *(["raw weights"] if has_raw else []),
+            *([f"CD x 1e-5 ({' / '.join(c[len('val_cd_'):] for c in settings)})"]
+              if settings else [])]
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for r, (step, hours, value) in zip(validated, points):
+        cells = [str(step), f"{hours:.2f}", *([f"{float(r['lr']):g}"] if args.detail else []),
+                 f"{value:.3f}"]
+        if has_raw:
+            cells.append(f"{float(r['val_score_raw']):.3f}" if r.get("val_score_raw") else "")
+        if settings:
+            cells.append(" / ".join(f"{float(r[c]) * 1e5:.2f}" if r.get(c) else "-"
+                                    for c in settings))
+        print("| " + " | ".join(cells) + " |")
     last_step = points[-1][0]
     cut = last_step - last_step / 5
     before = min((v for s, _, v in points if s <= cut), default=None)

@@ -43,7 +43,7 @@
 # checkpoint was committed (its numbers are in the model card); restarted 2026-12-18 on a
 # CPU without bf16 (float32, auto), with --ema 0.995 from step 41 on, the raw weights
 # scored at every validation up to step 1100 and at every fifth from step 1121 on
-# (--raw-every 5, saving ~1.5 min per validation), --set-lr 2.5e-4 at step 1795. It ran with:
+# (--raw-every 5: one validation instead of two), --set-lr 2.5e-4 at step 1795. It ran with:
 #   RUN_DIR=runs/v8_medium PRESET=medium LR=5e-4 LOSS_BALANCE=none VAL_EVERY=100 PATIENCE=3 \
 #     scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 --low-share 0 \
 #     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \

@@ -68,7 +68,7 @@ class TrainConfig:
             weights. 0: no average (runs before v0.8).
         raw_val_every: with ``ema_decay``, the raw weights are also scored (``log.csv``'s
             ``val_score_raw``) at every this-many-th validation; 0: never. Each costs a
-            second BatchNorm re-estimate and validation (~1.5 min on a 2-core CPU).
+            second BatchNorm re-estimate and validation, as long as the average's.
         seed: seed of the whole data stream and of the weight initialisation.
     """
 
