@@ -58,6 +58,23 @@
 #     --sigma-range 0.005,0.025 --low-share 0 --clean-share 0 \
 #     --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 --steps 20000 --ema 0.995
 #   (runs/v9_lite_ft_v01noise: the same with --sigma-range 0.005,0.02 --range-noise-share 0)
+# v0.9: the same fine-tunes with each patch's loss divided by its noise energy
+# (LOSS_BALANCE=noise BALANCE_FLOOR=0.005: every level of 0.5-2.5 % weighs the same) and
+# --raw-every 0: runs/v10_bal (v0.1's noise on the four samplings), runs/v11_bal_v8 (the v8
+# noise, range noise included), logs committed, no checkpoints:
+#   RUN_DIR=runs/v10_bal PRESET=lite LR=3e-5 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=100 PATIENCE=3 INIT_FROM=python/ipfn_fast/weights/default.safetensors \
+#     scripts/train_default.sh --sigma-range 0.005,0.02 --range-noise-share 0 --low-share 0 \
+#     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
+#     --steps 20000 --ema 0.995
+#   (runs/v11_bal_v8: --sigma-range 0.005,0.025 without --range-noise-share, --raw-every 0)
+# and run v12_wide_bal, v0.1 widened to medium with k = 16 on run v10_bal's data and loss
+# (flattened at 0.560-0.563, closed at step 510; log only):
+#   RUN_DIR=runs/v12_wide_bal PRESET=medium LR=5e-5 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=100 PATIENCE=3 INIT_FROM=python/ipfn_fast/weights/default.safetensors \
+#     scripts/train_default.sh --k 16 --widen --sigma-range 0.005,0.02 --range-noise-share 0 \
+#     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
+#     --seed 7 --steps 20000 --ema 0.995 --raw-every 0
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
