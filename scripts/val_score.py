@@ -13,25 +13,42 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_validation_args(parser: argparse.ArgumentParser, settings: str, seed: int) -> None:
+    """The options that pick the weights and the validation clouds (also used by
+    ``scripts/eval_inference_variants.py``)."""
     parser.add_argument("--weights", required=True, help="a shipped name or .safetensors")
-    parser.add_argument("--settings", default="poisson:0.015,scanline:0.0025")
+    parser.add_argument("--settings", default=settings, help="SAMPLING:NOISE,...")
     parser.add_argument("--val", nargs="+", default=[str(ROOT.parent / "shared/data/meshes" / m)
                                                      for m in ("m60.off", "trim-star.obj")])
     parser.add_argument("--cache", default=str(ROOT / "runs/v2/cache"))
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--seed", type=int, default=seed, help="the run's seed")
+
+
+def validation_setup(args: argparse.Namespace):
+    """``(model, settings, banks)`` of :func:`add_validation_args`' options: what
+    ``Trainer.validate`` of a run with these settings and seed scores (the validation
+    clouds at ``TrainConfig.val_points``, ``ipfn-fast train``'s default)."""
     import ipfn_fast
-    from ipfn_fast.train.data import CloudBank
-    from ipfn_fast.train.trainer import validation_score
+    from ipfn_fast.train.config import TrainConfig, parse_settings
+    from ipfn_fast.train.data import validation_banks
 
     model = ipfn_fast.load_model(args.weights) if Path(args.weights).exists() else args.weights
-    settings = [(item.split(":")[0], float(item.split(":")[1]))
-                for item in args.settings.split(",")]
-    banks = {sampling: CloudBank([Path(v) for v in args.val], (10000,), cache_dir=args.cache,
-                                 seed=args.seed + 1, samplings=(sampling,))
-             for sampling in {s for s, _ in settings}}
+    try:
+        settings = parse_settings(args.settings, "--settings")
+        banks = validation_banks([Path(v) for v in args.val], settings, TrainConfig.val_points,
+                                 args.cache, args.seed)
+    except ValueError as error:  # a bad setting or sampling name: the message names it
+        raise SystemExit(f"error: {error}") from None
+    return model, settings, banks
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_validation_args(parser, "poisson:0.015,scanline:0.0025", 0)
+    args = parser.parse_args()
+    from ipfn_fast.train.trainer import validation_score
+
+    model, settings, banks = validation_setup(args)
     score, per_setting = validation_score(model, banks, settings, args.seed)
     for name, cd in per_setting.items():
         print(f"{name}: mean CD {cd:.4g}")

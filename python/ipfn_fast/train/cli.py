@@ -95,6 +95,8 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
 
 def _noise_options(args: argparse.Namespace) -> dict:
     """The TrainConfig fields of the noise and validation flags that were given."""
+    from ipfn_fast.train.config import parse_settings
+
     out: dict = {}
     if args.sigma_range is not None:
         try:
@@ -109,15 +111,7 @@ def _noise_options(args: argparse.Namespace) -> dict:
     if args.range_noise_share is not None:
         out["range_noise_share"] = args.range_noise_share
     if args.val_settings is not None:
-        settings = []
-        for item in str(args.val_settings).split(","):
-            sampling, _, noise = item.partition(":")
-            try:
-                settings.append((sampling.strip(), float(noise)))
-            except ValueError:
-                raise ValueError(f"--val-settings must be SAMPLING:NOISE,..., "
-                                 f"got {args.val_settings!r}") from None
-        out["val_settings"] = tuple(settings)
+        out["val_settings"] = parse_settings(args.val_settings)
     return out
 
 
@@ -141,7 +135,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
     from ipfn_fast.nn import config_from_preset
     from ipfn_fast.train.config import TrainConfig
-    from ipfn_fast.train.data import CloudBank, list_sources
+    from ipfn_fast.train.data import CloudBank, list_sources, validation_banks
     from ipfn_fast.train.trainer import Trainer
 
     if args.threads:
@@ -184,12 +178,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     resolutions = tuple(int(r) for r in args.resolutions.split(","))
     cache = Path(args.out) / "cache"
     bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed, samplings=samplings)
-    val_banks = {}
-    for sampling in sorted({s for s, _ in train_config.val_settings}):
-        if val_sources:
-            val_banks[sampling] = CloudBank(val_sources, (train_config.val_points,),
-                                            cache_dir=cache, seed=args.seed + 1,
-                                            samplings=(sampling,))
+    val_banks = (validation_banks(val_sources, train_config.val_settings,
+                                  train_config.val_points, cache, args.seed)
+                 if val_sources else {})
     trainer = Trainer(model_config, train_config, bank, args.out, val_banks=val_banks,
                       device=args.device)
     resumed = trainer.load()

@@ -5,12 +5,30 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-__all__ = ["PRECISIONS", "SAMPLINGS", "TrainConfig"]
+__all__ = ["PRECISIONS", "SAMPLINGS", "TrainConfig", "parse_settings"]
 
 #: Surface sampling patterns of the training clouds (see :mod:`ipfn_fast.sampling`).
 SAMPLINGS = ("poisson", "uniform", "uneven", "scanline")
 
 PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def parse_settings(text: str, flag: str = "--val-settings") -> tuple[tuple[str, float], ...]:
+    """``"SAMPLING:NOISE,..."`` (e.g. ``"poisson:0.01,scanline:0.015"``) as
+    ``((sampling, noise), ...)``; the samplings and levels are checked by
+    :class:`TrainConfig`.
+
+    Raises:
+        ValueError: an item is not ``SAMPLING:NUMBER`` (the message names ``flag``).
+    """
+    settings = []
+    for item in str(text).split(","):
+        sampling, _, noise = item.partition(":")
+        try:
+            settings.append((sampling.strip(), float(noise)))
+        except ValueError:
+            raise ValueError(f"{flag} must be SAMPLING:NOISE,..., got {text!r}") from None
+    return tuple(settings)
 
 
 @dataclass

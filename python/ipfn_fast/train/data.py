@@ -26,6 +26,7 @@ __all__ = [
     "list_sources",
     "random_rotation",
     "rng_for",
+    "validation_banks",
 ]
 
 # Purposes of the seeded generators: keeps the streams independent of each other.
@@ -182,6 +183,16 @@ def add_training_noise(clean: np.ndarray, sigma: float, rng: np.random.Generator
         depth = rng.normal(0.0, np.sqrt(3.0) * sigma, size=len(clean))
         return clean + depth[:, None] * view[None, :]
     return clean + rng.normal(0.0, sigma, size=clean.shape)
+
+
+def validation_banks(sources: list[str | Path], settings, points: int,
+                     cache_dir: str | Path | None, seed: int) -> dict[str, CloudBank]:
+    """``{sampling: CloudBank}`` of the clean validation clouds of ``settings``
+    (``TrainConfig.val_settings``): every source sampled once per sampling at ``points``
+    points, with seed ``seed + 1`` (a run's training clouds take ``seed``)."""
+    return {sampling: CloudBank(sources, (int(points),), cache_dir=cache_dir, seed=seed + 1,
+                                samplings=(sampling,))
+            for sampling in sorted({s for s, _ in settings})}
 
 
 class PatchSampler:

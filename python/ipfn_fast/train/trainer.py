@@ -26,7 +26,8 @@ from ipfn_fast.train.config import TrainConfig
 from ipfn_fast.train.data import RNG_TARGET, RNG_VAL, CloudBank, PatchSampler, rng_for
 from ipfn_fast.train.loss import adaptive_loss, noise_balance
 
-__all__ = ["NORM_BATCH_BASE", "Trainer", "bf16_supported", "recalibrate_norm", "resolve_precision"]
+__all__ = ["NORM_BATCH_BASE", "Trainer", "bf16_supported", "recalibrate_norm", "resolve_precision",
+           "validation_clouds", "validation_score"]
 
 #: Batch index of the first BatchNorm calibration batch (:func:`recalibrate_norm`): far
 #: beyond any run's steps, so calibration batches are never trained on.
@@ -86,25 +87,34 @@ def validation_score(model, val_banks: dict, settings, seed: int,
         seed: the run's seed (the noise of each cloud follows from it).
     """
     from ipfn_fast.metrics import chamfer_distance
-    from ipfn_fast.noise import add_noise
     from ipfn_fast.pipeline import denoise
 
-    ratios, per_setting = [], {}
+    ratios, cds = [], {}
+    for name, clean, noisy in validation_clouds(val_banks, settings, seed):
+        filtered = denoise(noisy, model=model, device=device, guard=None)
+        cd = chamfer_distance(filtered, clean)
+        ratios.append(cd / chamfer_distance(noisy, clean))
+        cds.setdefault(name, []).append(cd)
+    score = float(np.mean(ratios)) if ratios else math.nan
+    return score, {name: float(np.mean(v)) for name, v in cds.items()}
+
+
+def validation_clouds(val_banks: dict, settings, seed: int):
+    """The validation clouds of :func:`validation_score`, for scripts that score other
+    things on them: yields ``(setting name "sampling@noise", clean, noisy)`` with
+    ``(N, 3)`` float32 unit-sphere clouds; the noise of each cloud follows from ``seed``,
+    the setting's position in ``settings`` and the cloud's in its bank. Settings whose
+    sampling has no bank are skipped."""
+    from ipfn_fast.noise import add_noise
+
     for s_index, (sampling, noise) in enumerate(settings):
         bank = val_banks.get(sampling)
         if bank is None:
             continue
-        cds = []
         for i, clean in enumerate(bank.all_clouds()):
             cloud_seed = int(rng_for(seed, RNG_VAL, 1000 * s_index + i).integers(2**31))
-            noisy = add_noise(clean, "gaussian", noise, seed=cloud_seed)
-            filtered = denoise(noisy, model=model, device=device, guard=None)
-            cd = chamfer_distance(filtered, clean)
-            ratios.append(cd / chamfer_distance(noisy, clean))
-            cds.append(cd)
-        per_setting[f"{sampling}@{noise:g}"] = float(np.mean(cds))
-    score = float(np.mean(ratios)) if ratios else math.nan
-    return score, per_setting
+            yield f"{sampling}@{noise:g}", clean, add_noise(clean, "gaussian", noise,
+                                                             seed=cloud_seed)
 
 
 class Trainer:
