@@ -14,6 +14,12 @@ data stream, interleaved step by step so that a shared machine's load hits all a
 Prints the median seconds per step, steps per hour and the speed-ups. bf16 only helps where
 the CPU has AMX or AVX512-BF16 (``ipfn_fast.train.bf16_supported``); elsewhere it emulates
 and is slower.
+
+Then the floor of the Rust-pass step in each precision: the matmul FLOPs of one step
+(counted by ``torch.profiler`` with ``with_flops``: every ``mm``/``addmm`` of the forward
+and backward passes) over the matmul rate measured here on all threads (an (8000, 256) x
+(256, 256) product, the shape of the widest edge and decoder layers), and how far the
+measured step is above it.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import trimesh
 from ipfn_fast.nn import config_from_preset
 from ipfn_fast.nn.layers import pytorch_edge_ops
 from ipfn_fast.train import CloudBank, TrainConfig, Trainer, bf16_supported
+from torch.profiler import ProfilerActivity, profile
 
 
 def _bank(folder: Path) -> CloudBank:
@@ -39,6 +46,24 @@ def _bank(folder: Path) -> CloudBank:
     trimesh.creation.capsule(height=1.0, radius=0.4, count=[32, 32]).export(capsule)
     return CloudBank([torus, capsule], (10000, 30000), cache_dir=folder / "cache",
                      samplings=("poisson", "scanline"))
+
+
+def matmul_flops(trainer: Trainer) -> float:
+    """FLOPs of the ``mm``/``addmm`` calls of one training step (forward, backward)."""
+    with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+        trainer.train_step()
+    return float(sum(e.flops for e in prof.key_averages() if e.key in ("aten::mm", "aten::addmm")))
+
+
+def matmul_rate(dtype: torch.dtype, seconds: float = 1.0) -> float:
+    """Measured FLOP/s of an (8000, 256) x (256, 256) product in ``dtype`` on all threads."""
+    a, b = torch.randn(8000, 256, dtype=dtype), torch.randn(256, 256, dtype=dtype)
+    a @ b
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        count += 1
+    return count * 2 * 8000 * 256 * 256 / (time.perf_counter() - start)
 
 
 def main() -> int:
@@ -55,7 +80,7 @@ def main() -> int:
           f"bf16 native on this CPU: {bf16_supported(torch.device('cpu'))}")
     variants = [(precision, ops) for precision in ("float32", "bfloat16")
                 for ops in ("pytorch", "rust")]
-    rows = []
+    rows, floors = [], []
     with tempfile.TemporaryDirectory() as tmp:
         bank = _bank(Path(tmp))
         for preset in args.presets.split(","):
@@ -79,6 +104,11 @@ def main() -> int:
                         times[precision, ops].append(time.perf_counter() - start)
             med = {v: statistics.median(t) for v, t in times.items()}
             k = model.k
+            for precision, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+                flops = matmul_flops(trainers[precision, "rust"])
+                rate = matmul_rate(dtype)
+                floors.append((f"{preset} (k = {k})", precision, flops, rate,
+                               med[precision, "rust"]))
             for precision in ("float32", "bfloat16"):
                 rows.append((f"{preset} (k = {k})", precision, med[precision, "pytorch"],
                              med[precision, "rust"]))
@@ -94,6 +124,12 @@ def main() -> int:
         else:
             print(f"| {preset} | {precision} | {torch_s:.2f} | {rust_s:.2f} | "
                   f"{torch_s / rust_s:.2f}x | {3600 / rust_s:.0f} |")
+    print("\n| preset | precision | matmul GFLOP/step | measured matmul GFLOP/s | floor s/step | "
+          "Rust passes s/step | above the floor |")
+    print("|---|---|---|---|---|---|---|")
+    for preset, precision, flops, rate, step in floors:
+        print(f"| {preset} | {precision} | {flops / 1e9:.0f} | {rate / 1e9:.0f} | "
+              f"{flops / rate:.2f} | {step:.2f} | {step * rate / flops:.1f}x |")
     return 0
 
 

@@ -621,3 +621,43 @@ def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
     assert "--raw-every" in capsys.readouterr().err
     with pytest.raises(ValueError, match="raw_val_every"):
         T.TrainConfig(raw_val_every=-1)
+
+
+_FAULTS_PROBE = """
+import resource, numpy as np
+from ipfn_fast.train.trainer import retain_freed_memory
+tuned = retain_freed_memory()
+def cycle():  # a training step's pattern: large activations allocated, then all freed
+    blocks = [np.ones(1 << 20) for _ in range(6)]  # 6 x 8 MB
+    del blocks
+cycle()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    cycle()
+print(tuned, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_retain_freed_memory_reuses_a_steps_blocks_without_page_faults():
+    import os
+    import platform
+    import subprocess
+    import sys
+
+    def probe(**env):
+        out = subprocess.run([sys.executable, "-c", _FAULTS_PROBE], check=True, text=True,
+                             capture_output=True, env={**os.environ, **env}).stdout.split()
+        return out[0] == "True", int(out[1])
+
+    system_tuned, system_faults = probe(IPFN_FAST_MALLOC="system")
+    tuned, faults = probe()
+    assert not system_tuned
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert tuned
+        # glibc's defaults hand blocks back and fault them in again: at least one 8 MB block
+        # (2,048 pages) a cycle (measured: 15,232 faults in 5 cycles); tuned, the heap keeps
+        # them (measured: 0).
+        assert system_faults >= 5 * 2048
+        assert faults < system_faults // 20
+    else:
+        assert not tuned

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
 import math
 import os
 import signal
@@ -27,11 +28,57 @@ from ipfn_fast.train.data import RNG_TARGET, RNG_VAL, CloudBank, PatchSampler, r
 from ipfn_fast.train.loss import adaptive_loss, noise_balance
 
 __all__ = ["NORM_BATCH_BASE", "Trainer", "bf16_supported", "recalibrate_norm", "resolve_precision",
-           "validation_clouds", "validation_score"]
+           "retain_freed_memory", "validation_clouds", "validation_score"]
 
 #: Batch index of the first BatchNorm calibration batch (:func:`recalibrate_norm`): far
 #: beyond any run's steps, so calibration batches are never trained on.
 NORM_BATCH_BASE = 1 << 40
+
+
+#: glibc's ``mallopt`` parameters (malloc.h) and the values :func:`retain_freed_memory` sets.
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_MMAP_THRESHOLD = 32 << 20  # glibc's largest (DEFAULT_MMAP_THRESHOLD_MAX on 64-bit)
+_TOP_PAD = 512 << 20
+_TRIM_THRESHOLD = (1 << 31) - 1
+#: Set to ``system`` to leave the C allocator as it is (``benches/bench_train_malloc.py``).
+MALLOC_ENV = "IPFN_FAST_MALLOC"
+_malloc_tuned = False
+
+
+def retain_freed_memory() -> bool:
+    """Keep freed memory in the process for reuse instead of handing it back to the OS
+    (glibc on Linux only; once per process; ``IPFN_FAST_MALLOC=system`` turns it off).
+
+    A training step allocates and frees the same large activations every time. glibc
+    serves blocks above its mmap threshold (128 KB, raised on the fly up to 32 MB) with a
+    fresh ``mmap`` and trims the heap's top, so every step page-faults its tensors in anew:
+    measured on a 2-core Xeon, 0.64-0.69 M minor faults and 3.3-3.9 s of kernel time per
+    ``medium`` step, about 30 % of its CPU time. Here the mmap threshold is pinned at glibc's
+    largest (32 MB), the heap grows in 512 MB steps and is never trimmed, so blocks up to
+    32 MB are reused from the heap: the process keeps its peak (which a step reaches anyway)
+    until it exits. Inference is left alone (``denoise`` at 50K points did not gain: 15.3
+    against 15.2 s), so a library user's process keeps glibc's defaults.
+
+    Returns:
+        True if the allocator was tuned (now or by an earlier call).
+    """
+    global _malloc_tuned
+    if _malloc_tuned:
+        return True
+    if os.environ.get(MALLOC_ENV, "").lower() == "system" or not _is_glibc():
+        return False
+    libc = ctypes.CDLL(None)
+    _malloc_tuned = all(libc.mallopt(option, value) == 1 for option, value in (
+        (_M_MMAP_THRESHOLD, _MMAP_THRESHOLD), (_M_TOP_PAD, _TOP_PAD),
+        (_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)))
+    return _malloc_tuned
+
+
+def _is_glibc() -> bool:
+    """Whether this process's C library is glibc (``mallopt`` with glibc's options)."""
+    import platform
+
+    return platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 
 def recalibrate_norm(model: torch.nn.Module, sampler: PatchSampler, batches: int,
@@ -135,6 +182,7 @@ class Trainer:
     def __init__(self, model_config: ModelConfig, train_config: TrainConfig, bank: CloudBank,
                  run_dir: str | Path, val_banks: dict[str, CloudBank] | None = None,
                  device: str | torch.device | None = None):
+        retain_freed_memory()  # the steps' large tensors are reused, not faulted in anew
         self.model_config = model_config
         self.config = train_config
         self.run_dir = Path(run_dir)
