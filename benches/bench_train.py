@@ -81,6 +81,9 @@ def main() -> int:
     variants = [(precision, ops) for precision in ("float32", "bfloat16")
                 for ops in ("pytorch", "rust")]
     rows, floors = [], []
+    # The matmul rates are the machine's, measured once for every preset.
+    rates = {precision: matmul_rate(dtype) for precision, dtype
+             in (("float32", torch.float32), ("bfloat16", torch.bfloat16))}
     with tempfile.TemporaryDirectory() as tmp:
         bank = _bank(Path(tmp))
         for preset in args.presets.split(","):
@@ -104,10 +107,9 @@ def main() -> int:
                         times[precision, ops].append(time.perf_counter() - start)
             med = {v: statistics.median(t) for v, t in times.items()}
             k = model.k
-            for precision, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
-                flops = matmul_flops(trainers[precision, "rust"])
-                rate = matmul_rate(dtype)
-                floors.append((f"{preset} (k = {k})", precision, flops, rate,
+            for precision, rate in rates.items():
+                floors.append((f"{preset} (k = {k})", precision,
+                               matmul_flops(trainers[precision, "rust"]), rate,
                                med[precision, "rust"]))
             for precision in ("float32", "bfloat16"):
                 rows.append((f"{preset} (k = {k})", precision, med[precision, "pytorch"],

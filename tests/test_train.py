@@ -640,9 +640,10 @@ print(tuned, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 def test_retain_freed_memory_reuses_a_steps_blocks_without_page_faults():
     import os
-    import platform
     import subprocess
     import sys
+
+    from ipfn_fast.train.trainer import _is_glibc
 
     def probe(**env):
         out = subprocess.run([sys.executable, "-c", _FAULTS_PROBE], check=True, text=True,
@@ -652,7 +653,7 @@ def test_retain_freed_memory_reuses_a_steps_blocks_without_page_faults():
     system_tuned, system_faults = probe(IPFN_FAST_MALLOC="system")
     tuned, faults = probe()
     assert not system_tuned
-    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+    if _is_glibc():
         assert tuned
         # glibc's defaults hand blocks back and fault them in again: at least one 8 MB block
         # (2,048 pages) a cycle (measured: 15,232 faults in 5 cycles); tuned, the heap keeps
