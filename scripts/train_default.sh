@@ -78,7 +78,8 @@
 # v0.10: run v13_medium_bal, the medium preset with k = 16 from scratch (identity start) on
 # the broadened data (four samplings, noise 0.5-2.5 %, range noise) with the balanced loss,
 # the moving average and precise BatchNorm; VAL_EVERY=100 to step 213, 200 after (each
-# validation cost about 2.5 minutes beside 7 of steps). Resume with:
+# validation cost about 2.5 minutes beside 7 of steps); resumed at step 1201 on 2026-12-21
+# (second session: best 0.610 at step 1800, stopped at step 1814, checkpoint committed). Resume with:
 #   RUN_DIR=runs/v13_medium_bal PRESET=medium LR=5e-4 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
 #     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
 #     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \

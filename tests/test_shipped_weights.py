@@ -320,3 +320,44 @@ def test_project_on_normals_keeps_only_the_normal_component():
         np.testing.assert_allclose(got, expect, atol=2e-5)
     with pytest.raises(ValueError, match="before .* and after .* must hold the same number"):
         project_on_normals(plane, after[:10])
+
+
+def test_quadric_half_steps_back_on_dense_clouds(surface, monkeypatch):
+    """Below 0.75 % the policy's first pass averages in local quadric projections, but only
+    where 12 neighbours span enough: the threshold shrinks with the median 1000-point patch
+    radius below 0.3 (network units), so a dense cloud at 0.5 % noise gets none. The radius
+    is the one the normalisation measured (a tiled run passes its planning sample's), else
+    measured on the input."""
+    from ipfn_fast import pipeline
+    from ipfn_fast.geometry import Normalization, network_normalization, unit_sphere
+
+    assert pipeline.quadric_half_below(0.6) == pipeline.quadric_half_below(0.3) == 0.0075
+    assert pipeline.quadric_half_below(0.15) == pytest.approx(0.00375)
+    assert pipeline.quadric_half_below(0.0) == 0.0
+    clean = surface[2]
+    radius = unit_sphere(clean).scale
+    noisy = add_noise(clean, "gaussian", 0.005, seed=5)
+    norm = network_normalization(noisy)
+    assert norm.patch_radius / norm.scale > 0.3  # 5000 points: wide patches
+    halves, measured = [], []
+    quadric_half, measure = pipeline._quadric_half, pipeline.median_patch_radius
+    monkeypatch.setattr(pipeline, "_quadric_half",
+                        lambda r: (halves.append(r), quadric_half(r))[1])
+    monkeypatch.setattr(pipeline, "median_patch_radius",
+                        lambda *a, **kw: (measured.append(1), measure(*a, **kw))[1])
+    level = 0.005 * radius
+    wide = ipfn_fast.denoise(noisy, noise=level, niters=1)
+    assert len(halves) == 1 and not measured  # the normalisation's radius was used
+    # The same cloud said to be as dense as a 50K-point one: no quadric half.
+    halves.clear()
+    dense_norm = Normalization(norm.center, norm.scale, 0.15 * norm.scale)
+    dense = ipfn_fast.denoise(noisy, noise=level, niters=1, normalization=dense_norm)
+    assert not halves and not np.array_equal(wide, dense)
+    bound = pipeline.auto_cap(0.005) * level  # without it the bound is the plain cap
+    assert np.linalg.norm(dense - noisy, axis=1).max() <= bound * (1 + 1e-9)
+    # A normalisation without a radius: measured on the input, the same decision as untiled.
+    halves.clear()
+    given = ipfn_fast.denoise(noisy, noise=level, niters=1,
+                              normalization=Normalization(norm.center, norm.scale))
+    assert measured and len(halves) == 1
+    np.testing.assert_allclose(given, wide, atol=1e-9 * radius)

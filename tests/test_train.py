@@ -662,3 +662,15 @@ def test_retain_freed_memory_reuses_a_steps_blocks_without_page_faults():
         assert faults < system_faults // 20
     else:
         assert not tuned
+
+
+def test_retain_freed_memory_rejects_an_unknown_setting_by_name(monkeypatch):
+    from ipfn_fast.train import trainer
+
+    monkeypatch.setenv(trainer.MALLOC_ENV, "sytem")  # a typo must not silently keep the tuning
+    with pytest.raises(ValueError, match="IPFN_FAST_MALLOC.*'sytem'"):
+        trainer.retain_freed_memory()
+    # Case and spaces do not matter; "system" leaves an untuned process untuned.
+    monkeypatch.setattr(trainer, "_malloc_tuned", False)
+    monkeypatch.setenv(trainer.MALLOC_ENV, " System ")
+    assert trainer.retain_freed_memory() is False

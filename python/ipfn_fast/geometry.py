@@ -53,10 +53,15 @@ class Normalization:
     Attributes:
         center: ``(3,)`` float64, the midpoint of the axis-aligned bounding box (input units).
         scale: float > 0, the largest distance of a point from ``center`` (input units).
+        patch_radius: the cloud's median :data:`DENSITY_PATCH`-point patch radius (input
+            units) where :func:`network_normalization` measured it or a tiled run passes its
+            planning sample's, so that ``denoise``'s density-dependent choices are made once
+            for the whole cloud; None where unknown (``denoise`` then measures its input).
     """
 
     center: np.ndarray
     scale: float
+    patch_radius: float | None = None
 
     def apply(self, points) -> np.ndarray:
         """``(M, 3)`` points in input units -> ``(M, 3)`` float64 unit-sphere points."""
@@ -157,9 +162,10 @@ def network_normalization(points, radius: float | None = None, num_threads: int 
         if len(points) <= DENSITY_PATCH:
             return norm  # fewer points than one patch: sparser than any training cloud
         radius = median_patch_radius(points, DENSITY_PATCH, num_threads=num_threads)
+    radius = float(radius)
     if radius < MIN_PATCH_RADIUS * norm.scale:
-        return Normalization(norm.center, float(radius) / MIN_PATCH_RADIUS)
-    return norm
+        return Normalization(norm.center, radius / MIN_PATCH_RADIUS, radius)
+    return Normalization(norm.center, norm.scale, radius)
 
 
 def patch_scales(sq_dists: np.ndarray, patch_radius: float = PATCH_RADIUS) -> np.ndarray:

@@ -28,7 +28,14 @@ import numpy as np
 import torch
 
 from ipfn_fast import ops
-from ipfn_fast.geometry import Normalization, network_normalization, patch_scales, unit_sphere
+from ipfn_fast.geometry import (
+    DENSITY_PATCH,
+    Normalization,
+    median_patch_radius,
+    network_normalization,
+    patch_scales,
+    unit_sphere,
+)
 from ipfn_fast.interop import foreign_cloud
 from ipfn_fast.nn.fast import FastIterativePFN
 from ipfn_fast.nn.model import IterativePFN
@@ -115,6 +122,18 @@ QUADRIC_MIN_CAP = 1.5
 #: 12 neighbours span little more than the noise, it raised the paper protocol's CD (1 %:
 #: 11.63 -> 12.49; on the second pass at 2.5 %: 23.79 -> 25.79).
 QUADRIC_BELOW = AUTO_LOW_NOISE_BELOW
+#: ... times ``min(1, r / QUADRIC_PATCH_RADIUS)`` for a cloud whose median 1000-point patch
+#: has radius ``r`` in the network's units (``geometry.median_patch_radius``; 0.13-0.6 for
+#: the development meshes at 10K points, median 0.34; 0.05-0.28 at 50K): the 12 neighbours
+#: of a denser cloud span less, so the same noise is a larger share of what its quadrics
+#: fit, and they follow it. On 24 training meshes at 50K points and 0.5 % noise
+#: (``scripts/eval_guard_density.py --noise 0.005 --off QUADRIC_BELOW``, offsets 0 and 1)
+#: the quadric half raised the CD on 21 (mean 5.650 with it, 5.557 without, 5.565 with this
+#: rule applied to the logged CDs). With 0.3 the 10K do-no-harm grid keeps its decisions
+#: but for 5 of its 252 clouds below 0.75 % (alligator at 0.5 %, the rod, the pocketed
+#: plate): 3 better, 2 worse, none worse than its input
+#: (``scripts/eval_quadric_flips.py``, ``docs/results/quadric_flips_10k_v010.log``).
+QUADRIC_PATCH_RADIUS = 0.3
 #: The weights the policy switches to there (a shipped name or a path; evaluation scripts
 #: point it at a candidate to compare policies).
 LOW_NOISE_MODEL = "lownoise"
@@ -531,12 +550,22 @@ def kurtosis_weights(unit: np.ndarray, num_threads: int = -1,
                    / (STRUCTURE_KURTOSIS_FULL - STRUCTURE_KURTOSIS_FREEZE), 0.0, 1.0)
 
 
+def quadric_half_below(patch_radius: float) -> float:
+    """The noise std (fraction of the network's radius) below which the policy's first pass
+    averages in the local quadrics, for a cloud whose median 1000-point patch has radius
+    ``patch_radius`` (network units): ``QUADRIC_BELOW`` (0.75 %) for patches of
+    ``QUADRIC_PATCH_RADIUS`` (0.3) and wider, proportionally less for denser clouds (0.375 %
+    at 0.15, a typical 50K-point cloud)."""
+    return QUADRIC_BELOW * min(1.0, max(float(patch_radius), 0.0) / QUADRIC_PATCH_RADIUS)
+
+
 def auto_bound(relative_noise: float) -> float:
     """The farthest a point moves under ``guard="auto"`` in one pass, in noise stds, for a
     noise std ``relative_noise`` below ``AUTO_GUARD_BELOW`` (fraction of the network's
     radius): the cap :func:`auto_cap`, or below ``QUADRIC_BELOW`` the weighted mean of it
     (the network's half) and the quadrics' cap (at least ``QUADRIC_MIN_CAP``): 1.2 at 0.1 %.
-    The structure share only lowers it."""
+    The structure share only lowers it, and so does a dense cloud's lower
+    :func:`quadric_half_below` (its bound is then :func:`auto_cap`)."""
     cap = auto_cap(relative_noise)
     if not 0 < relative_noise < QUADRIC_BELOW:
         return cap
@@ -638,6 +667,13 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     structure = (policy and project and stitching and relative > 0
                  and work.shape[0] >= NORMAL_K_STRUCTURE)
     quadrics = structure and quadric_half and relative < QUADRIC_BELOW
+    if quadrics:  # ... and only as far as the cloud's density allows
+        if first_norm.patch_radius:  # measured once for the whole cloud (or a tiled run's)
+            patch_radius = first_norm.patch_radius / first_norm.scale
+        else:
+            patch_radius = median_patch_radius(first_norm.apply(work), DENSITY_PATCH,
+                                               num_threads=num_threads)
+        quadrics = relative < quadric_half_below(patch_radius)
     for it in range(int(niters)):
         if normalization is None and it > 0:
             unit, norm = normalize(work, num_threads)

@@ -298,7 +298,7 @@ def run_tile(work_dir: str, tile: int, options: dict, count: int,
         center = np.asarray(norm["center"])
         if norm["scale"] < norm.get("sphere", norm["scale"]):
             center = (xyz.min(axis=0) + xyz.max(axis=0)) / 2.0
-        opts["normalization"] = Normalization(center, norm["scale"])
+        opts["normalization"] = Normalization(center, norm["scale"], norm.get("patch_radius"))
     smoothed = outliers = 0
     if len(xyz) >= k + 1 and (np.ptp(xyz, axis=0) > 0).any():
         out, mask = denoise(xyz, **opts)
@@ -495,7 +495,8 @@ def _bucket(stream: CloudStream, layout: TileLayout, work: Path, center: np.ndar
     sphere = math.sqrt(far)
     scale = min(sphere, radius / MIN_PATCH_RADIUS) if radius else sphere
     with atomic_write(work / "normalization.json", binary=False) as fh:
-        json.dump({"center": [float(c) for c in center], "sphere": sphere, "scale": scale}, fh)
+        json.dump({"center": [float(c) for c in center], "sphere": sphere, "scale": scale,
+                   "patch_radius": float(radius) if radius else None}, fh)
 
 
 def _assemble(stream: CloudStream, layout: TileLayout, work: Path, dst: Path,

@@ -40,8 +40,10 @@ _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 _MMAP_THRESHOLD = 32 << 20  # glibc's largest (DEFAULT_MMAP_THRESHOLD_MAX on 64-bit)
 _TOP_PAD = 512 << 20
 _TRIM_THRESHOLD = (1 << 31) - 1
-#: Set to ``system`` to leave the C allocator as it is (``benches/bench_train_malloc.py``).
+#: Set to ``system`` to leave the C allocator as it is (``benches/bench_train_malloc.py``);
+#: unset, empty or ``tuned`` tunes it; any other value is an error.
 MALLOC_ENV = "IPFN_FAST_MALLOC"
+_MALLOC_CHOICES = ("", "tuned", "system")
 _malloc_tuned = False
 
 
@@ -61,11 +63,19 @@ def retain_freed_memory() -> bool:
 
     Returns:
         True if the allocator was tuned (now or by an earlier call).
+
+    Raises:
+        ValueError: ``IPFN_FAST_MALLOC`` holds something other than ``tuned`` or ``system``
+            (a typo would otherwise silently keep the tuning the user meant to turn off).
     """
     global _malloc_tuned
+    choice = os.environ.get(MALLOC_ENV, "").strip().lower()
+    if choice not in _MALLOC_CHOICES:
+        raise ValueError(f"environment variable {MALLOC_ENV} must be 'tuned' or 'system' "
+                         f"(or unset); got {os.environ[MALLOC_ENV]!r}")
     if _malloc_tuned:
         return True
-    if os.environ.get(MALLOC_ENV, "").lower() == "system" or not _is_glibc():
+    if choice == "system" or not _is_glibc():
         return False
     libc = ctypes.CDLL(None)
     _malloc_tuned = all(libc.mallopt(option, value) == 1 for option, value in (

@@ -1,0 +1,88 @@
+"""Does the policy's projection-and-cap threshold (``pipeline.AUTO_GUARD_BELOW``, chosen at
+10K points) hold for denser clouds? ``denoise``'s defaults against the same policy with the
+projection turned off, on clouds of the training meshes.
+
+    python scripts/eval_guard_density.py                         # 12 training meshes, 50K
+    python scripts/eval_guard_density.py --resolution 10000 --noise 0.01,0.02 --every 3
+    python scripts/eval_guard_density.py --noise 0.005 --off QUADRIC_BELOW   # no quadric half
+
+The meshes are every ``--every``-th (from ``--offset``) of the 36 that are not evaluation meshes (sorted by
+name: a fixed rule, no picking); Poisson-disk samples (the protocol's clouds,
+``ipfn_fast.evaluate.evaluation_clouds``). ``project`` is ``denoise(noisy)``; ``no project``
+the same call with ``AUTO_GUARD_BELOW = 0`` (no projection onto normals, no cap, no quadric
+half; the weights are chosen as before), or with the threshold ``--off`` names set to 0
+(``QUADRIC_BELOW``: the projection and cap kept, the quadric half off). Per cloud: the estimated noise, the median radius
+of a 1000-point patch (``geometry.median_patch_radius``, unit sphere) and their ratio rho,
+and both CDs (x 1e5). Then the mean CD per noise level and the share of clouds where
+projecting wins, with rho's range.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from eval_guard import SHAPES
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--resolution", type=int, default=50000)
+    parser.add_argument("--noise", default="0.005,0.01")
+    parser.add_argument("--every", type=int, default=3, help="every n-th training mesh")
+    parser.add_argument("--offset", type=int, default=0, help="... from this one on")
+    parser.add_argument("--off", default="AUTO_GUARD_BELOW", choices=["AUTO_GUARD_BELOW",
+                                                                    "QUADRIC_BELOW"],
+                        help="the pipeline threshold the compared variant sets to 0")
+    parser.add_argument("--meshes", type=Path,
+                        default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
+    args = parser.parse_args()
+
+    import ipfn_fast
+    from ipfn_fast import pipeline
+    from ipfn_fast.evaluate import evaluation_clouds
+    from ipfn_fast.geometry import median_patch_radius, unit_sphere
+    from ipfn_fast.metrics import chamfer_distance
+    from ipfn_fast.noise import estimate_noise
+
+    files = sorted(p for p in args.meshes.iterdir()
+                   if p.suffix.lower() in (".obj", ".off", ".ply", ".stl") and p.stem not in SHAPES)
+    meshes = files[args.offset:: args.every]
+    print(f"{len(meshes)} of {len(files)} training meshes: {', '.join(m.stem for m in meshes)}",
+          flush=True)
+    specs = [("gaussian", float(s)) for s in args.noise.split(",")]
+    rows = []
+    threshold = getattr(pipeline, args.off)
+    for c in evaluation_clouds(meshes, [args.resolution], specs, ["poisson"]):
+        unit = unit_sphere(c.noisy).apply(c.noisy)
+        sigma = estimate_noise(c.noisy)
+        radius = median_patch_radius(unit, 1000)
+        project = ipfn_fast.denoise(c.noisy)
+        setattr(pipeline, args.off, 0.0)
+        try:
+            free = ipfn_fast.denoise(c.noisy)
+        finally:
+            setattr(pipeline, args.off, threshold)
+        cds = [chamfer_distance(x, c.clean) * 1e5 for x in (c.noisy, project, free)]
+        rows.append((c.scale, sigma, radius, *cds))
+        print(f"{c.shape} {c.scale * 100:g}%: noise read {sigma * 100:.3f} %, patch radius "
+              f"{radius:.4f}, rho {sigma / radius:.4f}; CD noisy {cds[0]:.3f}, project "
+              f"{cds[1]:.3f}, {args.off} = 0: {cds[2]:.3f}", flush=True)
+    other = "no project" if args.off == "AUTO_GUARD_BELOW" else f"{args.off} = 0"
+    print(f"\n{args.resolution} points, Poisson-disk; mean CD x 1e5\n")
+    print(f"| noise | clouds | rho (min-max) | noisy | defaults | {other} | defaults win |")
+    print("|---|---|---|---|---|---|---|")
+    table = np.array(rows)
+    for scale in sorted(set(table[:, 0])):
+        t = table[table[:, 0] == scale]
+        rho = t[:, 1] / t[:, 2]
+        print(f"| {scale * 100:g} % | {len(t)} | {rho.min():.3f}-{rho.max():.3f} | "
+              f"{t[:, 3].mean():.2f} | {t[:, 4].mean():.2f} | {t[:, 5].mean():.2f} | "
+              f"{int((t[:, 4] < t[:, 5]).sum())} of {len(t)} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
