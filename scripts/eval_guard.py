@@ -36,6 +36,21 @@ from ipfn_fast.pipeline import cap_displacement
 SHAPES = ("fertility", "m355", "cycloidal", "chair_model", "ADIS16480", "busted")
 
 
+def select_meshes(folder: Path, shapes: str) -> list[Path]:
+    """The mesh files of ``folder`` (sorted by name) that ``--shapes`` names: ``train`` =
+    every mesh but the evaluation meshes, ``all`` = all, else a comma list of file stems
+    (an error naming the option and the missing names otherwise)."""
+    files = sorted(p for p in folder.iterdir()
+                   if p.suffix.lower() in (".obj", ".off", ".ply", ".stl"))
+    if shapes in ("train", "all"):
+        return [p for p in files if shapes == "all" or p.stem not in SHAPES]
+    wanted = [n.strip() for n in shapes.split(",") if n.strip()]
+    missing = sorted(set(wanted) - {p.stem for p in files})
+    if missing:
+        raise SystemExit(f"error: --shapes: no mesh named {', '.join(missing)} in {folder}")
+    return [p for p in files if p.stem in wanted]
+
+
 def _weights_file(path: str) -> str:
     """A loadable weights file: shipped names and model files as they are; a training
     checkpoint (tensors + optimiser state) exported beside itself first."""
@@ -95,16 +110,7 @@ def main() -> None:
              *(f"policy {n}" for n in defaults)] + [
         f"{w}{suffix}" for w in weights
                                               for suffix in ("", *(f" cap {c:g}" for c in caps))]
-    files = sorted(p for p in args.meshes.iterdir()
-                   if p.suffix.lower() in (".obj", ".off", ".ply", ".stl"))
-    if args.shapes in ("train", "all"):
-        meshes = [p for p in files if args.shapes == "all" or p.stem not in SHAPES]
-    else:
-        wanted = [n.strip() for n in args.shapes.split(",") if n.strip()]
-        missing = sorted(set(wanted) - {p.stem for p in files})
-        if missing:
-            parser.error(f"--shapes: no mesh named {', '.join(missing)} in {args.meshes}")
-        meshes = [p for p in files if p.stem in wanted]
+    meshes = select_meshes(args.meshes, args.shapes)
     specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     jet = jet_method(12)
     rows: dict[tuple[str, str], list[float]] = {}

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from eval_guard import SHAPES
+from eval_guard import select_meshes
 
 
 def main() -> int:
@@ -47,8 +47,9 @@ def main() -> int:
     from ipfn_fast.metrics import chamfer_distance
     from ipfn_fast.noise import estimate_noise
 
-    files = sorted(p for p in args.meshes.iterdir()
-                   if p.suffix.lower() in (".obj", ".off", ".ply", ".stl") and p.stem not in SHAPES)
+    if args.every < 1 or args.offset < 0:
+        parser.error(f"--every must be >= 1 and --offset >= 0; got {args.every}, {args.offset}")
+    files = select_meshes(args.meshes, "train")
     meshes = files[args.offset:: args.every]
     print(f"{len(meshes)} of {len(files)} training meshes: {', '.join(m.stem for m in meshes)}",
           flush=True)

@@ -11,9 +11,13 @@ CD (x 1e5) noisy / before (the rule off: ``QUADRIC_PATCH_RADIUS`` ~ 0) / after, 
 """
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from eval_guard import select_meshes
 
 
 def main() -> int:
@@ -21,7 +25,8 @@ def main() -> int:
     parser.add_argument("--resolution", type=int, default=10000)
     parser.add_argument("--noise", default="0.001,0.0025,0.005")
     parser.add_argument("--samplings", default="poisson,scanline")
-    parser.add_argument("--shapes", default="", help="comma list of mesh stems (default: all)")
+    parser.add_argument("--shapes", default="all",
+                        help="'all', 'train' (no evaluation mesh) or a comma list of mesh stems")
     parser.add_argument("--meshes", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
     args = parser.parse_args()
@@ -33,10 +38,7 @@ def main() -> int:
     from ipfn_fast.metrics import chamfer_distance
     from ipfn_fast.noise import estimate_noise
 
-    wanted = {s.strip() for s in args.shapes.split(",") if s.strip()}
-    files = sorted(p for p in args.meshes.iterdir()
-                   if p.suffix.lower() in (".obj", ".off", ".ply", ".stl")
-                   and (not wanted or p.stem in wanted))
+    files = select_meshes(args.meshes, args.shapes)
     specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     rows = []
     for c in evaluation_clouds(files, [args.resolution], specs, args.samplings.split(",")):
