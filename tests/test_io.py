@@ -351,6 +351,55 @@ def test_lzf_round_trip_and_corruption():
         lzf_decompress(bytes([0, 1, 0x20]), 4)
 
 
+def test_lzf_codec_against_the_reference():
+    """The Rust codec against the numpy formulation it replaced (_reference): each decodes
+    the other's streams, and the sizes differ only by the hash table's collisions and the
+    1 MiB blocks (the reference finds every latest 3-byte match in one stream)."""
+    from ipfn_fast._reference import lzf_compress_naive, lzf_decompress_naive
+
+    rng = np.random.default_rng(11)
+    cloud = np.round(rng.normal(size=(4000, 3)) * 10, 2).astype(np.float32)
+    big = np.round(rng.normal(size=(120_000, 3)), 3).astype(np.float32)  # 1.4 MB: two blocks
+    cases = [b"", b"q", b"qr", b"abc" * 700, bytes(9000), rng.bytes(2000),
+             bytes(rng.integers(0, 4, 30000, dtype=np.uint8)), rng.bytes(9000) * 3,
+             np.ascontiguousarray(cloud.T).tobytes(), np.ascontiguousarray(big.T).tobytes()]
+    for data in cases:
+        packed, reference = lzf_compress(data), lzf_compress_naive(data)
+        assert lzf_decompress_naive(packed, len(data)) == data
+        assert lzf_decompress(reference, len(data)) == data
+        assert len(packed) <= 1.01 * len(reference) + 8, len(data)
+        assert lzf_compress(data, num_threads=1) == packed
+    assert lzf_compress(bytearray(b"abcabcabc")) == lzf_compress(b"abcabcabc")
+    with pytest.raises(TypeError, match="data must be bytes"):
+        lzf_compress("text")
+    with pytest.raises(ValueError, match="expected_size must be >= 0"):
+        lzf_decompress(b"", -1)
+    with pytest.raises(ValueError, match="cannot decompress to the 1000000000000 bytes"):
+        lzf_decompress(b"\x00a", 10**12)  # refused before any allocation
+    with pytest.raises(ValueError, match="num_threads"):
+        lzf_compress(b"abc", num_threads=-2)
+
+
+def test_binary_compressed_pcd_over_its_size_words_is_refused(tmp_path, monkeypatch):
+    """A cloud larger than binary_compressed's 32-bit size words can hold is an error that
+    names the file, before anything is written (the limit is lowered to test it)."""
+    from ipfn_fast.io import pcd
+
+    cloud = PointCloud(np.random.default_rng(2).normal(size=(50, 3)))
+    src = tmp_path / "small.pcd"
+    src.write_bytes(hand_pcd(["x", "y", "z"], [4, 4, 4], ["F", "F", "F"], [1, 1, 1],
+                              list(cloud.xyz.T), data="binary_compressed"))  # fmt: skip
+    read = read_points(src)
+    monkeypatch.setattr(pcd, "_COMPRESSED_MAX_BYTES", 50 * 12 - 1)
+    out = tmp_path / "out.pcd"
+    with pytest.raises(PointCloudFileError, match=r"out\.pcd: binary_compressed PCD holds at most"):
+        write_points(out, read)
+    assert not out.exists()
+    monkeypatch.setattr(pcd, "_COMPRESSED_MAX_BYTES", 50 * 12)
+    write_points(out, read)
+    assert_same(read, read_points(out))
+
+
 # ==================================================================== LAS / LAZ (via laspy)
 def laspy_file(path: Path, n: int = 300, seed: int = 6, point_format: int = 6,
                version: str = "1.4") -> laspy.LasData:

@@ -25,6 +25,9 @@ _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2",
               ("U", 4): "<u4", ("U", 8): "<u8", ("I", 1): "i1", ("I", 2): "<i2",
               ("I", 4): "<i4", ("I", 8): "<i8"}  # fmt: skip
 _DATA_KINDS = ("ascii", "binary", "binary_compressed")
+#: binary_compressed stores the compressed and plain sizes as 32-bit words (and LZF's
+#: positions are 32-bit in the Rust codec): the largest plain size it can hold.
+_COMPRESSED_MAX_BYTES = 2**32 - 2
 
 
 def _header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int, int]:
@@ -286,6 +289,11 @@ def write_pcd(fh: BinaryIO, cloud: PointCloud, path: Path) -> None:
             types.append(kind_char)
             counts.append(v.shape[1])
     dtypes = [np.dtype(_PCD_TYPES[(t, s)]) for t, s in zip(types, sizes)]
+    plain_bytes = n * sum(d.itemsize * c for d, c in zip(dtypes, counts))
+    if kind == "binary_compressed" and plain_bytes > _COMPRESSED_MAX_BYTES:
+        raise fail(path, f"binary_compressed PCD holds at most {_COMPRESSED_MAX_BYTES} bytes "
+                         f"of point data (32-bit size words); this cloud has {plain_bytes}: "
+                         "write DATA binary or another format")  # fmt: skip
     head = [
         "# .PCD v0.7 - Point Cloud Data file format",
         f"VERSION {version}",

@@ -1,5 +1,6 @@
 //! Pure-Rust kernels of ipfn_fast (no pyo3): KD-tree kNN, farthest point sampling,
-//! Gaussian patch weights, argmax stitching, evaluation metrics and outlier removal.
+//! Gaussian patch weights, argmax stitching, evaluation metrics, outlier removal and the
+//! LZF codec of compressed PCD files.
 //!
 //! Conventions: points are `[f32; 3]` (`[f64; 3]` for metrics and outliers) in any units;
 //! squared distances are in those units squared; indices are into the caller's point array.
@@ -13,6 +14,7 @@ pub mod feature_knn;
 pub mod fps;
 pub mod kdtree;
 pub mod knn;
+pub mod lzf;
 pub mod metrics;
 pub mod normals;
 pub mod outliers;

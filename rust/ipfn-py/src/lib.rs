@@ -8,6 +8,7 @@ use pyo3::prelude::*;
 mod convert;
 mod edge;
 mod graph;
+mod lzf;
 mod metrics;
 mod ops;
 mod outliers;
@@ -20,5 +21,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     edge::register(m)?;
     metrics::register(m)?;
     outliers::register(m)?;
+    lzf::register(m)?;
     Ok(())
 }
