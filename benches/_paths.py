@@ -23,6 +23,13 @@ def median_time(fn, repeats: int, warmup: int = 0) -> float:
     return statistics.median(times)
 
 
+def timed(fn):
+    """``(seconds, fn())``: one wall-clock timing that keeps the result."""
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
 def numpy_stitch(idx: np.ndarray, w: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
     """The numpy peer of argmax stitching: ``maximum.at`` scatter of the weights, the first
     winning membership per point by ``minimum.at``, then a gather of its ``(N, 3)`` values."""

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import numpy as np
+from _paths import timed
 from ipfn_fast import ops
 from ipfn_fast.outliers import add_outliers, remove_outliers
 
@@ -54,12 +54,6 @@ def open3d_keep(o3d, cloud, method: str, **kw) -> np.ndarray:
     keep = np.zeros(len(cloud.points), bool)
     keep[np.asarray(ind, dtype=np.int64)] = True
     return keep
-
-
-def timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - start, out
 
 
 def main() -> None:

@@ -18,10 +18,10 @@ from __future__ import annotations
 import argparse
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _paths import timed
 from ipfn_fast._reference import lzf_compress_naive, lzf_decompress_naive
 from ipfn_fast.io import PointCloud, lzf_compress, lzf_decompress, read_points, write_points
 
@@ -33,12 +33,6 @@ def torus_cloud(n: int, seed: int = 0) -> np.ndarray:
     pts = np.c_[ring * np.cos(u), ring * np.sin(u), 0.35 * np.sin(v)]
     pts += rng.normal(scale=0.005, size=pts.shape)
     return np.round(pts, 4).astype(np.float32)
-
-
-def timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - start, out
 
 
 def main() -> None:
