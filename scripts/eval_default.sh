@@ -5,7 +5,9 @@
 #   scripts/eval_default.sh                          # the paper's protocol, 10K and 50K
 #   GRID=harm RESOLUTIONS=10000 scripts/eval_default.sh   # the do-no-harm grid: noise 0 to
 #                                                    # 2.5 %, Poisson-disk and scan-line
-# Extra arguments go to ipfn-fast eval (e.g. --weights FILE to score other weights).
+# Extra arguments go to ipfn-fast eval: --default-weights FILE judges a candidate for the
+# shipped default under the whole policy (as the model card's tables are); --weights FILE
+# scores FILE alone, without the policy.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data/meshes}

@@ -14,8 +14,8 @@ one ``denoise(..., model, guard=None)`` per cloud (precision ``auto``), then
 displacements. ``auto NAME`` (``--policy-lownoise``) is the default policy with NAME's
 weights in place of the shipped ``lownoise`` (pipeline.LOW_NOISE_MODEL); ``policy NAME``
 (``--policy-default``) is the default policy with NAME's weights in place of the shipped
-``default`` (``denoise(noisy, NAME)``: the shipped ``lownoise`` still takes the clouds
-read below 0.75 %). Prints the CD of each variant per cloud and a
+``default`` (pipeline.DEFAULT_MODEL; the shipped ``lownoise`` still takes the clouds read
+below 0.75 %; before v0.11 this column was ``denoise(noisy, NAME)``, which runs no policy). Prints the CD of each variant per cloud and a
 table of means (x 1e5) with the number of shapes that came out worse than their input; at
 noise 0 (where any move is worse) the table gives the mean displacement in % of the
 unit-sphere radius instead (the issue's bound: 0.1 %).
@@ -124,7 +124,11 @@ def main() -> None:
             finally:
                 pipeline.LOW_NOISE_MODEL = "lownoise"
         for name, path in defaults.items():
-            variants[f"policy {name}"] = ipfn_fast.denoise(c.noisy, path)
+            pipeline.DEFAULT_MODEL = path
+            try:
+                variants[f"policy {name}"] = ipfn_fast.denoise(c.noisy)
+            finally:
+                pipeline.DEFAULT_MODEL = "default"
         for name, model in weights.items():
             out = ipfn_fast.denoise(c.noisy, model, guard=None)
             variants[name] = out

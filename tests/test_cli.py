@@ -209,6 +209,20 @@ def test_eval_bad_options(tmp_path, mesh_dir, capsys):
     assert cli.main(["eval", "--meshes", meshes, "--resolutions", "abc"]) == 2
     assert cli.main(["eval", "--meshes", meshes, "--methods", "magic"]) == 2
     assert capsys.readouterr().err.count("ipfn-fast: error:") == 4
+    # Weights files are checked before any cloud is scored, and named with their flag.
+    for flag in ("--weights", "--default-weights"):
+        assert cli.main(["eval", "--meshes", meshes, flag, str(tmp_path / "w.safetensors")]) == 2
+        assert f"{flag}: " in capsys.readouterr().err
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not weights")
+    assert cli.main(["eval", "--meshes", meshes, "--default-weights", str(bad)]) == 2
+    assert "--default-weights: " in (err := capsys.readouterr().err) and "cannot load" in err
+    from ipfn_fast.weights import resolve_weights_path
+
+    shipped = str(resolve_weights_path("default").with_suffix(".safetensors"))
+    assert cli.main(["eval", "--meshes", meshes, "--weights", shipped,
+                     "--default-weights", shipped]) == 2
+    assert "not both" in capsys.readouterr().err
 
 
 def test_train_arguments_go_to_the_trainer(monkeypatch, tmp_path):

@@ -168,6 +168,48 @@ def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, mo
                                   ipfn_fast.denoise(noisy, model, guard=None))
 
 
+def test_a_candidate_default_is_judged_under_the_whole_policy(surface, tmp_path, monkeypatch):
+    """pipeline.DEFAULT_MODEL (``ipfn-fast eval --default-weights``, ``eval_guard.py
+    --policy-default``) puts other weights in the place of the shipped ``default`` with the
+    policy still on: a copy of the shipped file gives the same output to the bit; other
+    weights (here the shipped ``lownoise``) are projected and capped like the shipped ones,
+    where passing them as ``model`` runs them unguarded."""
+    from ipfn_fast import pipeline
+    from ipfn_fast.evaluate import ipfn_method
+    from ipfn_fast.geometry import unit_sphere
+
+    clean = surface[2]
+    radius = unit_sphere(clean).scale
+    noisy = add_noise(clean, "gaussian", 0.01, seed=9)
+    level = 0.01  # between AUTO_LOW_NOISE_BELOW and AUTO_GUARD_BELOW: default weights, capped
+    shipped = ipfn_fast.denoise(noisy, noise=level * radius, niters=1)
+    copy, _ = ipfn_fast.save_model(ipfn_fast.load_model("default"), tmp_path / "candidate")
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL", str(copy))
+    np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=level * radius, niters=1),
+                                  shipped)
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL", "lownoise")
+    other = ipfn_fast.denoise(noisy, noise=level * radius, niters=1)
+    cap = pipeline.auto_bound(level) * level * radius
+    assert np.linalg.norm(other - noisy, axis=1).max() <= cap * (1 + 1e-9)
+    assert np.abs(other - shipped).max() > 1e-3 * radius  # other weights really ran
+    alone = ipfn_fast.denoise(noisy, "lownoise", noise=level * radius, niters=1)
+    assert np.linalg.norm(alone - noisy, axis=1).max() > cap
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL", "default")
+    # The evaluation's method sets and restores it around each cloud.
+    run = ipfn_method(default_weights=str(resolve_path("lownoise")), noise=level * radius,
+                      niters=1)
+    np.testing.assert_array_equal(run(noisy), other)
+    assert pipeline.DEFAULT_MODEL == "default"
+    with pytest.raises(ValueError, match="not both"):
+        ipfn_method(weights=str(copy), default_weights=str(copy))
+
+
+def resolve_path(name: str):
+    from ipfn_fast.weights import resolve_weights_path
+
+    return resolve_weights_path(name).with_suffix(".safetensors")
+
+
 def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface, monkeypatch):
     """niters="auto" (default): a second pass of the whole policy when the first pass's
     output still reads between AUTO_REPEAT_ABOVE and _BELOW, deciding from that residual (so it equals

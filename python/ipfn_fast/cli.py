@@ -373,8 +373,18 @@ def _cmd_eval(args) -> int:
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     jet_ks = _int_list(args.jet_k, "--jet-k")
     bilateral_ks = _int_list(args.bilateral_k, "--bilateral-k")
+    for flag, path in (("--weights", args.weights), ("--default-weights", args.default_weights)):
+        if path is not None:  # a missing or unreadable file is named here, not mid-run
+            try:
+                _load_model(path)
+            except CliError as err:
+                raise CliError(f"{flag}: {err}") from None
+    if args.weights is not None and args.default_weights is not None:
+        raise CliError("eval takes --weights (scored alone) or --default-weights (scored "
+                       "under the default policy), not both")
     try:
-        methods = build_methods(names, jet_ks, args.weights, bilateral_ks)
+        methods = build_methods(names, jet_ks, args.weights, bilateral_ks,
+                                default_weights=args.default_weights)
     except ImportError as err:
         raise CliError(str(err)) from None
     except ValueError as err:
@@ -501,7 +511,13 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--jet-k", default="24", help="comma-separated k values for jet smoothing")
     e.add_argument("--bilateral-k", default="24",
                    help="comma-separated k values for CGAL bilateral smoothing")
-    e.add_argument("--weights", default=None, help="IterativePFN weights (default: bundled)")
+    e.add_argument("--weights", default=None,
+                   help="IterativePFN weights file, scored alone: no do-no-harm policy "
+                        "(default: the bundled weights under the default policy)")
+    e.add_argument("--default-weights", default=None, metavar="FILE",
+                   help="score the default policy with FILE in place of the bundled default "
+                        "weights (the bundled lownoise weights keep the clouds that read "
+                        "below 0.75 %% noise): how a candidate for the shipped weights is judged")
     e.add_argument("--shapes", default=None, help="comma-separated mesh names (file stems)")
     e.add_argument("--out", default=None, help="directory for JSON and CSV results")
     e.add_argument("--figures", default=None, help="directory for heat-map PNGs")

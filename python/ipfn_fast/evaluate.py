@@ -125,15 +125,33 @@ def bilateral_method(k: int, iterations: int = 3, sharpness_angle: float = 30.0)
     return smooth
 
 
-def ipfn_method(weights: str | None = None, **denoise_kwargs) -> Method:
-    """IterativePFN through ``ipfn_fast.denoise`` (bundled weights when ``weights`` is None)."""
+def ipfn_method(weights: str | None = None, default_weights: str | None = None,
+                **denoise_kwargs) -> Method:
+    """IterativePFN through ``ipfn_fast.denoise``: the default policy with the bundled
+    weights when ``weights`` is None; ``weights`` alone (no policy: its thresholds were
+    chosen for the shipped weights) when given; with ``default_weights``, the default
+    policy with those weights in place of the shipped ``default``
+    (``pipeline.DEFAULT_MODEL``; the shipped ``lownoise`` keeps the clouds that read below
+    0.75 %), which is how a candidate for the shipped weights is judged."""
     import ipfn_fast
+    from ipfn_fast import pipeline
 
+    if weights is not None and default_weights is not None:
+        raise ValueError("give weights (scored alone) or default_weights (scored under the "
+                         "default policy), not both")
     model = ipfn_fast.load_model(weights) if weights is not None else None
+    if default_weights is not None:
+        ipfn_fast.load_model(default_weights)  # a bad file fails here, not mid-evaluation
     denoise_kwargs.setdefault("progress", False)
 
     def run(points: np.ndarray) -> np.ndarray:
-        return np.asarray(ipfn_fast.denoise(points, model=model, **denoise_kwargs))
+        if default_weights is None:
+            return np.asarray(ipfn_fast.denoise(points, model=model, **denoise_kwargs))
+        shipped, pipeline.DEFAULT_MODEL = pipeline.DEFAULT_MODEL, default_weights
+        try:
+            return np.asarray(ipfn_fast.denoise(points, **denoise_kwargs))
+        finally:
+            pipeline.DEFAULT_MODEL = shipped
 
     return run
 
@@ -143,9 +161,11 @@ def build_methods(
     jet_ks: Sequence[int] = (24,),
     weights: str | None = None,
     bilateral_ks: Sequence[int] = (24,),
+    default_weights: str | None = None,
 ) -> dict[str, Method]:
-    """The CLI's method set: ``ipfn``, ``noisy``, ``jet`` (one entry per k: ``jet k=24``)
-    and ``bilateral`` (likewise: ``bilateral k=24``)."""
+    """The CLI's method set: ``ipfn`` (:func:`ipfn_method` of ``weights`` /
+    ``default_weights``), ``noisy``, ``jet`` (one entry per k: ``jet k=24``) and
+    ``bilateral`` (likewise: ``bilateral k=24``)."""
     methods: dict[str, Method] = {}
     for name in names:
         if name == "noisy":
@@ -157,7 +177,7 @@ def build_methods(
             for k in bilateral_ks:
                 methods[f"bilateral k={int(k)}"] = bilateral_method(int(k))
         elif name == "ipfn":
-            methods["ipfn"] = ipfn_method(weights)
+            methods["ipfn"] = ipfn_method(weights, default_weights)
         else:
             raise ValueError(f"unknown method {name!r}; choose from ipfn, jet, bilateral, noisy")
     return methods

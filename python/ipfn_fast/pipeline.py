@@ -137,6 +137,12 @@ QUADRIC_PATCH_RADIUS = 0.3
 #: The weights the policy switches to there (a shipped name or a path; evaluation scripts
 #: point it at a candidate to compare policies).
 LOW_NOISE_MODEL = "lownoise"
+#: The weights of ``model=None``, which the policy runs everywhere else (a shipped name or
+#: a path). Only evaluation scripts change it, to judge a candidate ``default`` under the
+#: whole policy (``scripts/eval_guard.py --policy-default``): passing the candidate as
+#: ``model`` would turn the policy off, since its thresholds were chosen for the shipped
+#: weights.
+DEFAULT_MODEL = "default"
 #: ``niters="auto"``: another pass of the whole policy where the output's estimated noise
 #: (fraction of the radius) reads between these two. Chosen on the validation meshes (m60,
 #: trim-star at 10K-50K points, 1-2.5 % noise, Poisson-disk and scan lines): outputs that
@@ -412,13 +418,16 @@ def _load_fused(key: tuple[str, float], dtype: torch.dtype = torch.float32) -> F
 
 
 def resolve_model(model: Any = None, fast: bool = True) -> torch.nn.Module:
-    """None (shipped "default"), a name, a path, an IterativePFN or a FastIterativePFN ->
-    the network to run (fused unless ``fast=False``; the caller's model is never modified)."""
+    """None (:data:`DEFAULT_MODEL`: the shipped "default"), a name, a path, an IterativePFN
+    or a FastIterativePFN -> the network to run (fused unless ``fast=False``; the caller's
+    model is never modified)."""
     from ipfn_fast.weights import load_model, resolve_weights_path
 
     if isinstance(model, FastIterativePFN):
         return model
-    if model is None or isinstance(model, (str, os.PathLike)):
+    if model is None:
+        model = DEFAULT_MODEL
+    if isinstance(model, (str, os.PathLike)):
         if not fast:
             return load_model(model)
         return _load_fused(_model_cache_key(resolve_weights_path(model)))
@@ -638,7 +647,7 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     # ... as a fraction of the radius of the sphere the network sees its patches in.
     first_norm = normalization or network_normalization(work, num_threads=num_threads)
     relative = sigma / first_norm.scale if sigma else 0.0
-    chosen = model
+    chosen = DEFAULT_MODEL if model is None else model
     if policy and relative < AUTO_LOW_NOISE_BELOW:
         chosen = LOW_NOISE_MODEL
         network = resolve_model(chosen, fast=fast)
