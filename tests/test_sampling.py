@@ -12,6 +12,7 @@ from ipfn_fast.sampling import (
     sample_scanlines,
     sample_surface,
     sample_surface_uniform,
+    thin_shell,
 )
 from scipy.spatial import cKDTree
 
@@ -252,3 +253,29 @@ def test_sample_surface_rejects_bad_arguments():
         sample_surface(v, f, 10, "blue")
     with pytest.raises(ValueError, match="n must be a positive integer"):
         sample_surface(v, f, 0, "scanline")
+
+
+def test_thin_shell_puts_a_reversed_sheet_behind_every_face(sphere):
+    v, f = box_mesh()
+    t = 0.05
+    sv, sf = thin_shell(v, f, t)
+    assert sv.shape == (len(v) + 3 * len(f), 3) and sf.shape == (2 * len(f), 3)
+    np.testing.assert_array_equal(sf[: len(f)], f)  # the mesh itself comes first
+    outer = trimesh.Trimesh(v, f, process=False)
+    inner = trimesh.Trimesh(sv, sf[len(f):], process=False)
+    # Each copy lies exactly t behind its face (sharp box edges included), facing the other way.
+    np.testing.assert_allclose(inner.face_normals, -outer.face_normals, atol=1e-12)
+    gap = np.einsum("ij,ij->i", outer.triangles_center - inner.triangles_center,
+                    outer.face_normals)
+    np.testing.assert_allclose(gap, t, atol=1e-12)
+    np.testing.assert_allclose(inner.area_faces, outer.area_faces, rtol=1e-12)
+    # Sampled, a sphere's shell is two sheets: half the points at radius 2, half at 2 - t
+    # (the flat faces of the icosphere sit a little inside it).
+    sv, sf = thin_shell(*sphere, 0.2)
+    radii = np.linalg.norm(sample_surface(sv, sf, 4000, "poisson", seed=1), axis=1)
+    outer_share = np.mean(radii > 1.9)
+    assert 0.4 < outer_share < 0.6 and np.all((radii > 1.75) & (radii < 2.001))
+    assert np.all((radii > 1.9) | (radii < 1.81))
+    for bad in (0.0, -1.0, float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="thickness"):
+            thin_shell(v, f, bad)

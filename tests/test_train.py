@@ -129,6 +129,57 @@ def test_bank_holds_every_sampling_pattern(tiny_mesh, tmp_path):
     np.testing.assert_array_equal(again.clouds["scanline"][0], bank.clouds["scanline"][0])
 
 
+def test_bank_draws_thin_walled_clouds_and_the_sampler_their_share(tiny_mesh, tmp_path):
+    """shell_thickness adds a two-sheet version of every mesh per resolution and sampling
+    (thickness log-uniform in the range, fixed per mesh and resolution, cached); the
+    sampler draws shell_share of its instances from them, and with shell_share = 0 its
+    stream is exactly that of a bank without shells (so older runs resume unchanged)."""
+    kw = dict(resolutions=(400, 500), cache_dir=tmp_path / "cache",
+              samplings=("poisson", "scanline"))
+    bank = T.CloudBank([tiny_mesh], shell_thickness=(0.1, 0.2), **kw)
+    plain = T.CloudBank([tiny_mesh], **kw)
+    for sampling in ("poisson", "scanline"):
+        assert [len(c) for c in bank.shells[sampling]] == [400, 500]
+        assert plain.shells[sampling] == []
+        for cloud, name in zip(bank.shells[sampling], bank.shell_names[sampling]):
+            t = float(name.rsplit(" ", 1)[1])
+            assert 0.1 <= t <= 0.2 and name.startswith(f"ico.obj@{len(cloud)}:{sampling}:shell")
+            radii = np.linalg.norm(cloud, axis=1)  # unit sphere: sheets at 1 and 1 - t
+            assert 0.3 < np.mean(radii > 1 - t / 2) < 0.7
+            assert np.all((radii > 1 - t - 0.03) & (radii < 1.001))
+    again = T.CloudBank([tiny_mesh], shell_thickness=(0.1, 0.2), **kw)
+    assert again.shell_names == bank.shell_names
+    np.testing.assert_array_equal(again.shells["scanline"][1], bank.shells["scanline"][1])
+
+    def sampler(bank, share):
+        cfg = T.TrainConfig(patch_size=64, batch_size=2, patches_per_cloud=1, streams=1,
+                            shell_share=share, sampling_weights={"poisson": 1.0,
+                                                                 "scanline": 1.0})
+        return T.PatchSampler(bank, cfg)
+
+    off, without = sampler(bank, 0.0), sampler(plain, 0.0)
+    for i in range(6):
+        np.testing.assert_array_equal(off.patch(i)[0], without.patch(i)[0])
+    def two_sheets(sampler, i):
+        # Rotations and scales keep the sphere's centre at the origin: one sheet has radii
+        # within 2 % of each other, a shell of thickness >= 0.1 spreads them by 10 % or more.
+        radii = np.linalg.norm(sampler._instance(0, i).clean, axis=1)
+        return radii.min() / radii.max() < 0.95
+
+    half = sampler(bank, 0.5)
+    assert 10 <= sum(two_sheets(half, i) for i in range(40)) <= 30
+    assert all(two_sheets(sampler(bank, 1.0), i) for i in range(5))
+    assert not any(two_sheets(off, i) for i in range(5))
+    with pytest.raises(ValueError, match="shell_share"):
+        sampler(plain, 0.5)
+    with pytest.raises(ValueError, match="shell_thickness"):
+        T.CloudBank([tiny_mesh], shell_thickness=(0.0, 0.1), **kw)
+    with pytest.raises(ValueError, match="shell_thickness"):
+        T.TrainConfig(shell_thickness=(0.0, 0.1))
+    with pytest.raises(ValueError, match="shell_share"):
+        T.TrainConfig(shell_share=1.5)
+
+
 def test_patches_are_centred_scaled_and_weighted(tiny_mesh, tmp_path):
     trainer = _trainer(tiny_mesh, tmp_path)
     noisy, clean, weights, sigma0 = trainer.sampler.patch(5)
@@ -174,10 +225,10 @@ def test_clouds_denser_than_the_rule_are_seen_enlarged(tiny_mesh, tmp_path):
     trainer = T.Trainer(legacy, cfg, bank, tmp_path / "run")
     sampler = trainer.sampler
     dense, sparse = bank.clouds["poisson"]
-    factor = sampler._density_factor("poisson", 0, dense.astype(np.float64))
+    factor = sampler._density_factor(("poisson", False, 0), dense.astype(np.float64))
     expected = unit_sphere(dense).scale / network_normalization(dense).scale
     assert factor == pytest.approx(expected) and factor > 1.3
-    assert sampler._density_factor("poisson", 1, sparse.astype(np.float64)) == 1.0
+    assert sampler._density_factor(("poisson", False, 1), sparse.astype(np.float64)) == 1.0
     # An instance of the dense cloud (scale augmentation off) reaches beyond the unit ball.
     for i in range(8):
         inst = sampler._instance(0, i)
@@ -203,18 +254,21 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
                      "--val-points", "400", "--precision", "float32", "--no-progress",
                      "--sigma-range", "0.004,0.012", "--low-share", "0.5",
                      "--clean-share", "0.2", "--range-noise-share", "0.6", "--freeze-norm",
-                     "--val-settings", "scanline:0.003,poisson:0.005"])
+                     "--val-settings", "scanline:0.003,poisson:0.005",
+                     "--shell-share", "0.3", "--shell-thickness", "0.02,0.04"])
     assert code == 0
+    assert list((out / "cache").glob("ico.obj.400.0.shell*.npy"))  # the bank drew shells
     header = (out / "log.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["val_cd_scanline@0.003", "val_cd_poisson@0.005"]
     config = T.TrainConfig.from_dict(read_checkpoint(out / "checkpoint.safetensors")[1]["train_config"])
     assert config.sigma_range == (0.004, 0.012)
     assert (config.low_share, config.clean_share) == (0.5, 0.2)
     assert config.range_noise_share == 0.6 and config.freeze_norm
+    assert (config.shell_share, config.shell_thickness) == (0.3, (0.02, 0.04))
     assert config.norm_batches == 0  # --freeze-norm keeps the statistics: no recalibration
     capsys.readouterr()
     for flag, value in (("--sigma-range", "0.01"), ("--val-settings", "poisson"),
-                        ("--norm-batches", "-2")):
+                        ("--norm-batches", "-2"), ("--shell-thickness", "0.02")):
         assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                          flag, value]) == 2
         assert flag in capsys.readouterr().err

@@ -23,6 +23,7 @@ __all__ = [
     "sample_surface",
     "sample_surface_uniform",
     "sample_uneven",
+    "thin_shell",
 ]
 
 #: The sampling patterns of :func:`sample_surface`.
@@ -218,6 +219,38 @@ def sample_scanlines(vertices, faces, n: int, rng: np.random.Generator,
     frac = (positions - cumulative[seg]) / np.maximum(lengths[seg], 1e-300)
     frac = np.clip(frac, 0.0, 1.0)[:, None]
     return segs[seg, 0] + frac * (segs[seg, 1] - segs[seg, 0])
+
+
+def thin_shell(vertices, faces, thickness: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh with a second sheet ``thickness`` behind it: a thin-walled version of it.
+
+    Every triangle gets a copy moved by ``thickness`` against its own normal, with the
+    winding reversed (so the copy faces the other way, as the inner face of a wall does).
+    Moving faces rather than vertices keeps each copy exactly ``thickness`` from its plane at
+    sharp edges too (where averaged vertex normals would tilt it); the copies of neighbouring
+    faces then overlap or part by up to ``thickness`` along the edges. Two sheets a few noise
+    stds apart are what thin-walled parts are (sheet metal, trays, boxes, leaves), where a
+    filter that knows only single surfaces pulls both sheets onto one.
+
+    Args:
+        vertices: (V, 3) float array; faces: (F, 3) integer array.
+        thickness: distance between the sheets, in the mesh units, > 0.
+
+    Returns:
+        ``(vertices (V + 3F, 3) float64, faces (2F, 3) int64)``: the original mesh, then the
+        copy with three vertices of its own per face.
+    """
+    v, f = _check_mesh(vertices, faces)
+    if not (isinstance(thickness, (int, float, np.integer, np.floating))
+            and np.isfinite(thickness) and thickness > 0):
+        raise ValueError(f"thickness must be a positive number; got {thickness!r}")
+    corners = v[f]  # (F, 3, 3)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    inner = (corners - thickness * normal[:, None, :])[:, ::-1]  # reversed winding
+    inner_faces = len(v) + np.arange(3 * len(f)).reshape(-1, 3)
+    return np.concatenate([v, inner.reshape(-1, 3)]), np.concatenate([f, inner_faces])
 
 
 def sample_surface(vertices, faces, n: int, sampling: str = "poisson", seed: int = 0) -> np.ndarray:

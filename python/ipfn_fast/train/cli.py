@@ -64,6 +64,13 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--range-noise-share", type=float, default=None,
                         help="share of noisy instances whose noise lies along one viewing "
                              "direction (default 0.25; v0.1 was trained with 0)")
+    parser.add_argument("--shell-share", type=float, default=None,
+                        help="share of instances drawn from thin-walled versions of the meshes "
+                             "(a second sheet behind every face: ipfn_fast.sampling.thin_shell; "
+                             "default 0: none)")
+    parser.add_argument("--shell-thickness", default=None,
+                        help="LO,HI: the walls' thickness, fraction of the unit sphere, "
+                             "log-uniform, one per mesh and resolution (default 0.01,0.05)")
     parser.add_argument("--val-settings", default=None,
                         help="SAMPLING:NOISE,...: validation settings (default "
                              "poisson:0.015,scanline:0.0025)")
@@ -110,6 +117,14 @@ def _noise_options(args: argparse.Namespace) -> dict:
         out["clean_share"] = args.clean_share
     if args.range_noise_share is not None:
         out["range_noise_share"] = args.range_noise_share
+    if args.shell_share is not None:
+        out["shell_share"] = args.shell_share
+    if args.shell_thickness is not None:
+        try:
+            lo, hi = (float(v) for v in str(args.shell_thickness).split(","))
+        except ValueError:
+            raise ValueError(f"--shell-thickness must be LO,HI, got {args.shell_thickness!r}") from None
+        out["shell_thickness"] = (lo, hi)
     if args.val_settings is not None:
         out["val_settings"] = parse_settings(args.val_settings)
     return out
@@ -177,7 +192,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         train_config = TrainConfig.from_dict({**train_config.to_dict(), **noise_options})
     resolutions = tuple(int(r) for r in args.resolutions.split(","))
     cache = Path(args.out) / "cache"
-    bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed, samplings=samplings)
+    bank = CloudBank(sources, resolutions, cache_dir=cache, seed=args.seed, samplings=samplings,
+                     shell_thickness=(train_config.shell_thickness
+                                      if train_config.shell_share > 0 else None))
     val_banks = (validation_banks(val_sources, train_config.val_settings,
                                   train_config.val_points, cache, args.seed)
                  if val_sources else {})
@@ -188,7 +205,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         trainer.init_weights_from(args.init_from, widen=args.widen)
     if args.set_lr is not None:
         trainer.set_lr(args.set_lr)
-    n_clouds = len(bank.all_clouds())
+    n_clouds = len(bank.all_clouds()) + sum(len(c) for c in bank.shells.values())
     print(f"{'resumed at step ' + str(trainer.step) if resumed else 'new run'}: "
           f"{n_clouds} training clouds from {len(sources)} sources, "
           f"{trainer.model.num_parameters():,} parameters ({model_config.preset}), "

@@ -40,7 +40,9 @@ class TrainConfig:
     teaches the network to leave clean surfaces alone); else with probability ``low_share``
     a low level, log-uniform in ``low_sigma_range``; else uniform in ``sigma_range``. With
     probability ``range_noise_share`` the noise is along one viewing direction (a range
-    sensor's depth error, same total variance) instead of isotropic.
+    sensor's depth error, same total variance) instead of isotropic. With probability
+    ``shell_share`` the clean cloud is a thin-walled version of its mesh
+    (:func:`ipfn_fast.sampling.thin_shell`, the bank's ``shells``).
 
     Attributes:
         patch_size: P, points of a noisy training patch; the clean patch has 1.2 P.
@@ -52,6 +54,10 @@ class TrainConfig:
             radius.
         low_sigma_range, low_share, clean_share, range_noise_share: see above.
         sampling_weights: relative frequency of each pattern of :data:`SAMPLINGS`.
+        shell_share: share of instances drawn from the bank's thin-walled clouds (0: none,
+            and the data stream is that of runs before v0.11).
+        shell_thickness: range of the walls' thickness, fraction of the unit-sphere radius
+            (one thickness per mesh and resolution, drawn by the bank).
         scale_range: random scale augmentation.
         loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
         loss_balance: "none" (the paper's mean over patches) or "noise": each patch's loss
@@ -101,6 +107,8 @@ class TrainConfig:
     range_noise_share: float = 0.25
     sampling_weights: dict[str, float] = field(default_factory=lambda: {
         "poisson": 0.45, "uniform": 0.15, "uneven": 0.15, "scanline": 0.25})
+    shell_share: float = 0.0
+    shell_thickness: tuple[float, float] = (0.01, 0.05)
     scale_range: tuple[float, float] = (0.8, 1.2)
     loss: str = "adaptive"
     loss_balance: str = "none"
@@ -143,7 +151,7 @@ class TrainConfig:
                              "freeze_norm keeps fixed: use one or the other")
         if self.patch_size < 2 or self.batch_size < 1:
             raise ValueError("patch_size must be >= 2 and batch_size >= 1")
-        for name in ("sigma_range", "low_sigma_range", "scale_range"):
+        for name in ("sigma_range", "low_sigma_range", "scale_range", "shell_thickness"):
             lo, hi = (float(s) for s in getattr(self, name))
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must be (low, high) with 0 <= low <= high, "
@@ -151,7 +159,10 @@ class TrainConfig:
             setattr(self, name, (lo, hi))
         if self.low_sigma_range[0] <= 0:
             raise ValueError("low_sigma_range must start above 0 (it is log-uniform)")
-        for name in ("low_share", "clean_share", "range_noise_share"):
+        if self.shell_thickness[0] <= 0:
+            raise ValueError(f"shell_thickness must be (low, high) with 0 < low <= high, "
+                             f"got {self.shell_thickness}")
+        for name in ("low_share", "clean_share", "range_noise_share", "shell_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.low_share + self.clean_share > 1:

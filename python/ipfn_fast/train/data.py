@@ -9,6 +9,7 @@ checkpoint needs no data-loader state to resume exactly.
 from __future__ import annotations
 
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,21 +91,36 @@ class CloudBank:
             and resolution.
         cache_dir: where the samples are cached as ``.npy`` (None: no cache).
         seed: seed of the samples.
+        shell_thickness: ``(low, high)``, fraction of the unit-sphere radius: also draw a
+            thin-walled version of every mesh (:func:`ipfn_fast.sampling.thin_shell`) per
+            resolution and sampling, its thickness log-uniform in the range, one per mesh
+            and resolution (a pure function of the seed, the file name and the resolution),
+            so that walls from 0.5 to 10 noise stds thick are seen. None: no shells.
 
     Attributes:
         clouds: ``{sampling: [(N, 3) float32 unit-sphere clouds]}``; names likewise.
+        shells: the thin-walled clouds, by sampling likewise (empty lists without
+            ``shell_thickness``; point-cloud sources have none); ``shell_names`` likewise.
     """
 
     def __init__(self, sources: list[str | Path], resolutions=(10000, 30000, 50000),
                  cache_dir: str | Path | None = None, seed: int = 0,
-                 samplings: tuple[str, ...] = ("poisson",)):
-        from ipfn_fast.sampling import load_mesh, sample_surface
+                 samplings: tuple[str, ...] = ("poisson",),
+                 shell_thickness: tuple[float, float] | None = None):
+        from ipfn_fast.sampling import load_mesh, sample_surface, thin_shell
 
         unknown = set(samplings) - set(SAMPLINGS)
         if unknown:
             raise ValueError(f"samplings must be among {', '.join(SAMPLINGS)}, got {sorted(unknown)}")
         self.clouds: dict[str, list[np.ndarray]] = {s: [] for s in samplings}
         self.names: dict[str, list[str]] = {s: [] for s in samplings}
+        self.shells: dict[str, list[np.ndarray]] = {s: [] for s in samplings}
+        self.shell_names: dict[str, list[str]] = {s: [] for s in samplings}
+        if shell_thickness is not None:
+            lo, hi = (float(t) for t in shell_thickness)
+            if not 0 < lo <= hi:
+                raise ValueError(f"shell_thickness must be (low, high) with 0 < low <= high, "
+                                 f"got {shell_thickness}")
         cache = Path(cache_dir) if cache_dir else None
         if cache:
             cache.mkdir(parents=True, exist_ok=True)
@@ -122,23 +138,35 @@ class CloudBank:
                 continue
             mesh = None
             for n in resolutions:
+                thickness = None
+                if shell_thickness is not None:
+                    draw = np.random.default_rng([seed, zlib.crc32(source.name.encode()), n])
+                    thickness = float(np.exp(draw.uniform(np.log(lo), np.log(hi))))
                 for sampling in samplings:
                     tag = "" if sampling == "poisson" else f".{sampling}"
-                    cached = cache / f"{source.name}.{n}.{seed}{tag}.npy" if cache else None
-                    if cached is not None and cached.exists():
-                        cloud = np.load(cached)
-                    else:
-                        if mesh is None:
-                            vertices, faces = load_mesh(source)
-                            mesh = (unit_sphere(vertices, str(source)).apply(vertices), faces)
-                        cloud = sample_surface(mesh[0], mesh[1], n, sampling,
-                                               seed=seed).astype(np.float32)
-                        if cached is not None:
-                            tmp = cached.with_suffix(".tmp.npy")
-                            np.save(tmp, cloud)
-                            os.replace(tmp, cached)
-                    self.clouds[sampling].append(cloud)
-                    self.names[sampling].append(f"{source.name}@{n}:{sampling}")
+                    for shell in (False, True) if thickness is not None else (False,):
+                        suffix = f".shell{thickness:.6f}" if shell else ""
+                        cached = (cache / f"{source.name}.{n}.{seed}{tag}{suffix}.npy"
+                                  if cache else None)
+                        if cached is not None and cached.exists():
+                            cloud = np.load(cached)
+                        else:
+                            if mesh is None:
+                                vertices, faces = load_mesh(source)
+                                mesh = (unit_sphere(vertices, str(source)).apply(vertices), faces)
+                            v, f = thin_shell(*mesh, thickness) if shell else mesh
+                            cloud = sample_surface(v, f, n, sampling, seed=seed).astype(np.float32)
+                            if cached is not None:
+                                tmp = cached.with_suffix(".tmp.npy")
+                                np.save(tmp, cloud)
+                                os.replace(tmp, cached)
+                        if shell:
+                            self.shells[sampling].append(cloud)
+                            self.shell_names[sampling].append(
+                                f"{source.name}@{n}:{sampling}:shell {thickness:.4f}")
+                        else:
+                            self.clouds[sampling].append(cloud)
+                            self.names[sampling].append(f"{source.name}@{n}:{sampling}")
         if not any(self.clouds.values()):
             raise ValueError("no training shapes: give at least one mesh or point-cloud file")
 
@@ -211,12 +239,15 @@ class PatchSampler:
         self.config = config
         self.patch_radius = patch_radius
         self._instances: dict[int, tuple[int, _Instance]] = {}
-        self._density: dict[tuple[str, int], float] = {}
+        self._density: dict[tuple[str, bool, int], float] = {}
         weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
         if not any(w > 0 for w in weights.values()):
             # A bank of one pattern (e.g. point-cloud sources): use what there is.
             weights = {s: 1.0 for s, c in bank.clouds.items() if c}
         self._samplings = [s for s in weights if weights[s] > 0]
+        if config.shell_share > 0 and not all(bank.shells.get(s) for s in self._samplings):
+            raise ValueError("shell_share > 0 needs thin-walled clouds of every sampling: "
+                             "build the CloudBank from meshes with shell_thickness")
         total = sum(weights[s] for s in self._samplings)
         self._sampling_p = np.array([weights[s] / total for s in self._samplings])
 
@@ -227,13 +258,15 @@ class PatchSampler:
         cfg = self.config
         rng = rng_for(cfg.seed, RNG_CLOUD, instance_id)
         sampling = self._samplings[rng.choice(len(self._samplings), p=self._sampling_p)]
-        pool = self.bank.clouds[sampling]
+        # (drawn only where shells are asked for: without them the stream is as before)
+        shell = cfg.shell_share > 0 and rng.uniform() < cfg.shell_share
+        pool = self.bank.shells[sampling] if shell else self.bank.clouds[sampling]
         which = int(rng.integers(len(pool)))
         clean = pool[which].astype(np.float64)
         if self.patch_radius is None:
             # The inference normalisation's density rule: a cloud denser than
             # MIN_PATCH_RADIUS allows is seen enlarged (network_normalization).
-            clean *= self._density_factor(sampling, which, clean)
+            clean *= self._density_factor((sampling, shell, which), clean)
         scale = rng.uniform(*cfg.scale_range)
         clean = (clean @ random_rotation(rng).T) * scale
         sigma0 = draw_sigma(rng, cfg) * scale
@@ -243,10 +276,9 @@ class PatchSampler:
         self._instances[stream] = (instance_id, inst)
         return inst
 
-    def _density_factor(self, sampling: str, which: int, clean: np.ndarray) -> float:
+    def _density_factor(self, key: tuple[str, bool, int], clean: np.ndarray) -> float:
         """Factor from the bank's unit sphere to :func:`network_normalization` (1 for all
-        but the densest clouds), cached per cloud."""
-        key = (sampling, which)
+        but the densest clouds), cached per cloud ``(sampling, shell, index)``."""
         if key not in self._density:
             sphere = unit_sphere(clean).scale
             net = network_normalization(clean, num_threads=1).scale
