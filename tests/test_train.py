@@ -134,8 +134,8 @@ def test_bank_draws_thin_walled_clouds_and_the_sampler_their_share(tiny_mesh, tm
     (thickness log-uniform in the range, fixed per mesh and resolution, cached); the
     sampler draws shell_share of its instances from them, and with shell_share = 0 its
     stream is exactly that of a bank without shells (so older runs resume unchanged)."""
-    kw = dict(resolutions=(400, 500), cache_dir=tmp_path / "cache",
-              samplings=("poisson", "scanline"))
+    kw = {"resolutions": (400, 500), "cache_dir": tmp_path / "cache",
+          "samplings": ("poisson", "scanline")}
     bank = T.CloudBank([tiny_mesh], shell_thickness=(0.1, 0.2), **kw)
     plain = T.CloudBank([tiny_mesh], **kw)
     for sampling in ("poisson", "scanline"):
