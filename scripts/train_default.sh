@@ -79,11 +79,18 @@
 # the broadened data (four samplings, noise 0.5-2.5 %, range noise) with the balanced loss,
 # the moving average and precise BatchNorm; VAL_EVERY=100 to step 213, 200 after (each
 # validation cost about 2.5 minutes beside 7 of steps); resumed at step 1201 on 2026-12-21
-# (second session: best 0.610 at step 1800, stopped at step 1814, checkpoint committed). Resume with:
+# (second session: best 0.610 at step 1800, stopped at step 1814, checkpoint committed).
+# v0.11: from step 1837 with --set-lr 1.25e-4 and VAL_EVERY=100, in bf16 (auto) on a CPU with
+# AVX512-BF16; steps 2329-2845 with --threads 1 beside the shell branch below (best 0.596 at
+# step 2700; checkpoint of step 2845 committed). Resume with:
 #   RUN_DIR=runs/v13_medium_bal PRESET=medium LR=5e-4 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
-#     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
+#     VAL_EVERY=100 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
 #     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
 #     --seed 7 --steps 40000 --ema 0.995 --raw-every 0
+# v0.11: run v14_shell, v13 from its step 2329 with a quarter of the clouds thin-walled
+# (two sheets 1-5 % of the radius apart, ipfn_fast.sampling.thin_shell), --threads 1 beside
+# v13 to step 2846 (log committed, no checkpoint):
+#   ... the v13 command ... --threads 1 --shell-share 0.25 --shell-thickness 0.01,0.05
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
