@@ -100,17 +100,22 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     return parser
 
 
+def _range(text, flag: str) -> tuple[float, float]:
+    """``"LO,HI"`` -> ``(LO, HI)``; a ValueError naming ``flag`` otherwise."""
+    try:
+        lo, hi = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ValueError(f"{flag} must be LO,HI, got {text!r}") from None
+    return lo, hi
+
+
 def _noise_options(args: argparse.Namespace) -> dict:
     """The TrainConfig fields of the noise and validation flags that were given."""
     from ipfn_fast.train.config import parse_settings
 
     out: dict = {}
     if args.sigma_range is not None:
-        try:
-            lo, hi = (float(v) for v in str(args.sigma_range).split(","))
-        except ValueError:
-            raise ValueError(f"--sigma-range must be LO,HI, got {args.sigma_range!r}") from None
-        out["sigma_range"] = (lo, hi)
+        out["sigma_range"] = _range(args.sigma_range, "--sigma-range")
     if args.low_share is not None:
         out["low_share"] = args.low_share
     if args.clean_share is not None:
@@ -120,11 +125,7 @@ def _noise_options(args: argparse.Namespace) -> dict:
     if args.shell_share is not None:
         out["shell_share"] = args.shell_share
     if args.shell_thickness is not None:
-        try:
-            lo, hi = (float(v) for v in str(args.shell_thickness).split(","))
-        except ValueError:
-            raise ValueError(f"--shell-thickness must be LO,HI, got {args.shell_thickness!r}") from None
-        out["shell_thickness"] = (lo, hi)
+        out["shell_thickness"] = _range(args.shell_thickness, "--shell-thickness")
     if args.val_settings is not None:
         out["val_settings"] = parse_settings(args.val_settings)
     return out
