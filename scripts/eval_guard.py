@@ -14,11 +14,12 @@ one ``denoise(..., model, guard=None)`` per cloud (precision ``auto``), then
 displacements. ``auto NAME`` (``--policy-lownoise``) is the default policy with NAME's
 weights in place of the shipped ``lownoise`` (pipeline.LOW_NOISE_MODEL); ``policy NAME``
 (``--policy-default``) is the default policy with NAME's weights in place of the shipped
-``default`` (pipeline.DEFAULT_MODEL; the shipped ``lownoise`` still takes the clouds read
-below 0.75 %; before v0.11 this column was ``denoise(noisy, NAME)``, which runs no policy). Prints the CD of each variant per cloud and a
-table of means (x 1e5) with the number of shapes that came out worse than their input; at
-noise 0 (where any move is worse) the table gives the mean displacement in % of the
-unit-sphere radius instead (the issue's bound: 0.1 %).
+``default`` (evaluate.ipfn_method's ``default_weights``; the shipped ``lownoise`` still
+takes the clouds read below 0.75 %; before v0.11 this column was ``denoise(noisy, NAME)``,
+which runs no policy). Prints the CD of each variant per cloud and a table of means (x 1e5)
+with the number of shapes that came out worse than their input; at noise 0 (where any move
+is worse) the table gives the mean displacement in % of the unit-sphere radius instead (the
+issue's bound: 0.1 %).
 """
 
 import argparse
@@ -27,7 +28,7 @@ from pathlib import Path
 import ipfn_fast
 import numpy as np
 from ipfn_fast import pipeline
-from ipfn_fast.evaluate import evaluation_clouds, jet_method
+from ipfn_fast.evaluate import evaluation_clouds, ipfn_method, jet_method
 from ipfn_fast.geometry import unit_sphere
 from ipfn_fast.metrics import chamfer_distance
 from ipfn_fast.noise import estimate_noise
@@ -104,7 +105,7 @@ def main() -> None:
     caps = [float(c) for c in args.caps.split(",") if c.strip()]
     candidates = {n: _weights_file(w) for n, w in
                   _named(args.policy_lownoise, "--policy-lownoise").items()}
-    defaults = {n: _weights_file(w) for n, w in
+    defaults = {n: ipfn_method(default_weights=_weights_file(w)) for n, w in
                 _named(args.policy_default, "--policy-default").items()}
     names = ["noisy", "jet k=12", "auto", *(f"auto {n}" for n in candidates),
              *(f"policy {n}" for n in defaults)] + [
@@ -123,12 +124,8 @@ def main() -> None:
                 variants[f"auto {name}"] = ipfn_fast.denoise(c.noisy)
             finally:
                 pipeline.LOW_NOISE_MODEL = "lownoise"
-        for name, path in defaults.items():
-            pipeline.DEFAULT_MODEL = path
-            try:
-                variants[f"policy {name}"] = ipfn_fast.denoise(c.noisy)
-            finally:
-                pipeline.DEFAULT_MODEL = "default"
+        for name, policy in defaults.items():
+            variants[f"policy {name}"] = policy(c.noisy)
         for name, model in weights.items():
             out = ipfn_fast.denoise(c.noisy, model, guard=None)
             variants[name] = out

@@ -8,6 +8,7 @@ checkpoint needs no data-loader state to resume exactly.
 
 from __future__ import annotations
 
+import functools
 import os
 import zlib
 from dataclasses import dataclass
@@ -50,6 +51,39 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     rot_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rot_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     return rot_z @ rot_y @ rot_x
+
+
+def _unit_mesh(source: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh file ``source`` in its unit sphere: ``(vertices, faces)``."""
+    from ipfn_fast.sampling import load_mesh
+
+    vertices, faces = load_mesh(source)
+    return unit_sphere(vertices, str(source)).apply(vertices), faces
+
+
+def _shell_mesh(mesh_of, thickness: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ipfn_fast.sampling.thin_shell` of the mesh ``mesh_of()``."""
+    from ipfn_fast.sampling import thin_shell
+
+    return thin_shell(*mesh_of(), thickness)
+
+
+def _sample_cached(cache: Path | None, stem: str, mesh_of, n: int, sampling: str,
+                   seed: int) -> np.ndarray:
+    """``n`` float32 points of the mesh ``mesh_of()`` in pattern ``sampling``: read from
+    ``cache/stem.npy`` when there, else sampled (the mesh is loaded only then) and written
+    there atomically (no cache: None)."""
+    from ipfn_fast.sampling import sample_surface
+
+    cached = cache / f"{stem}.npy" if cache else None
+    if cached is not None and cached.exists():
+        return np.load(cached)
+    cloud = sample_surface(*mesh_of(), n, sampling, seed=seed).astype(np.float32)
+    if cached is not None:
+        tmp = cached.with_suffix(".tmp.npy")
+        np.save(tmp, cloud)
+        os.replace(tmp, cached)
+    return cloud
 
 
 def _is_point_file(path: Path) -> bool:
@@ -107,7 +141,6 @@ class CloudBank:
                  cache_dir: str | Path | None = None, seed: int = 0,
                  samplings: tuple[str, ...] = ("poisson",),
                  shell_thickness: tuple[float, float] | None = None):
-        from ipfn_fast.sampling import load_mesh, sample_surface, thin_shell
 
         unknown = set(samplings) - set(SAMPLINGS)
         if unknown:
@@ -136,37 +169,24 @@ class CloudBank:
                                           .astype(np.float32))
                 self.names[first].append(source.name)
                 continue
-            mesh = None
+            mesh_of = functools.cache(functools.partial(_unit_mesh, source))
             for n in resolutions:
-                thickness = None
+                shell_of = None  # the thin-walled mesh of this resolution, built on demand
                 if shell_thickness is not None:
                     draw = np.random.default_rng([seed, zlib.crc32(source.name.encode()), n])
                     thickness = float(np.exp(draw.uniform(np.log(lo), np.log(hi))))
+                    shell_of = functools.cache(functools.partial(_shell_mesh, mesh_of, thickness))
                 for sampling in samplings:
-                    tag = "" if sampling == "poisson" else f".{sampling}"
-                    for shell in (False, True) if thickness is not None else (False,):
-                        suffix = f".shell{thickness:.6f}" if shell else ""
-                        cached = (cache / f"{source.name}.{n}.{seed}{tag}{suffix}.npy"
-                                  if cache else None)
-                        if cached is not None and cached.exists():
-                            cloud = np.load(cached)
-                        else:
-                            if mesh is None:
-                                vertices, faces = load_mesh(source)
-                                mesh = (unit_sphere(vertices, str(source)).apply(vertices), faces)
-                            v, f = thin_shell(*mesh, thickness) if shell else mesh
-                            cloud = sample_surface(v, f, n, sampling, seed=seed).astype(np.float32)
-                            if cached is not None:
-                                tmp = cached.with_suffix(".tmp.npy")
-                                np.save(tmp, cloud)
-                                os.replace(tmp, cached)
-                        if shell:
-                            self.shells[sampling].append(cloud)
-                            self.shell_names[sampling].append(
-                                f"{source.name}@{n}:{sampling}:shell {thickness:.4f}")
-                        else:
-                            self.clouds[sampling].append(cloud)
-                            self.names[sampling].append(f"{source.name}@{n}:{sampling}")
+                    stem = f"{source.name}.{n}.{seed}" + ("" if sampling == "poisson"
+                                                          else f".{sampling}")
+                    self.clouds[sampling].append(
+                        _sample_cached(cache, stem, mesh_of, n, sampling, seed))
+                    self.names[sampling].append(f"{source.name}@{n}:{sampling}")
+                    if shell_of is not None:
+                        self.shells[sampling].append(_sample_cached(
+                            cache, f"{stem}.shell{thickness:.6f}", shell_of, n, sampling, seed))
+                        self.shell_names[sampling].append(
+                            f"{source.name}@{n}:{sampling}:shell {thickness:.4f}")
         if not any(self.clouds.values()):
             raise ValueError("no training shapes: give at least one mesh or point-cloud file")
 
