@@ -91,6 +91,13 @@
 # (two sheets 1-5 % of the radius apart, ipfn_fast.sampling.thin_shell), --threads 1 beside
 # v13 to step 2846 (log committed, no checkpoint):
 #   ... the v13 command ... --threads 1 --shell-share 0.25 --shell-thickness 0.01,0.05
+# v0.12: v14_shell is the main line (v13 is left at step 2845): resumed at step 2846 with both
+# threads, VAL_EVERY=200 from step 2887 on (a validation costs about 110 s, 200 steps 15
+# minutes here). Resume with:
+#   RUN_DIR=runs/v14_shell PRESET=medium LR=5e-4 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
+#     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
+#     --seed 7 --steps 40000 --ema 0.995 --raw-every 0 --shell-share 0.25 --shell-thickness 0.01,0.05
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
