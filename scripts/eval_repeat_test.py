@@ -8,7 +8,8 @@ residual noise (% of the network's scale, as the repeat test compares them):
   share ``noise._sheet_factor``), the other structure tests left out;
 - ``full``: every structure test (``estimate_noise``'s default);
 
-then, where today's rule takes a second pass, that pass (exactly as ``denoise`` runs it;
+then, where today's rule takes a second pass (``pipeline._repeat_test``, the test ``denoise``
+runs), that pass (exactly as ``denoise`` runs it;
 checked bit-identical against ``denoise(niters="auto")`` on the first such cloud) and the
 ``v03`` reading of its output (``after``). Prints one
 line per cloud with the CDs (x 1e5) of the input, one pass and ``auto``, so that any rule
@@ -103,22 +104,18 @@ def main() -> None:
         norm = network_normalization(o1)
         to_net = unit_sphere(o1).scale / norm.scale
         q = pipeline.RESIDUAL_QUERIES
-        v03 = noise_mod.estimate_noise(o1, num_queries=q, structure_tests=False)
         readings = {
-            "v03": v03 * to_net,
+            "v03": noise_mod.estimate_noise(o1, num_queries=q, structure_tests=False) * to_net,
             "sheet": sheet_only(o1, q) * to_net,
             "full": noise_mod.estimate_noise(o1, num_queries=q) * to_net,
         }
-        residual = readings["v03"]
-        repeat = (level < pipeline.AUTO_REPEAT_INPUT_BELOW
-                  and pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
-                  and residual < pipeline.AUTO_REPEAT_SHARE * level)
+        repeat = pipeline._repeat_test(o1, level, None, -1)  # denoise's own test
         cd_in = chamfer_distance(c.noisy, c.clean)
         cd1 = chamfer_distance(o1, c.clean)
         cd_auto = cd1
-        if repeat:
-            sigma = v03 * unit_sphere(o1).scale  # in input units, as denoise computes it
-            o2, _ = run(o1, noise=sigma, niters=1, normalization=norm, quadric_half=False)
+        if repeat is not None:
+            sigma, norm2 = repeat
+            o2, _ = run(o1, noise=sigma, niters=1, normalization=norm2, quadric_half=False)
             if not checked:  # the replica is today's niters="auto"
                 auto = ipfn_fast.denoise(c.noisy)
                 assert np.array_equal(o2.astype(auto.dtype), auto), "replica differs"
@@ -129,7 +126,7 @@ def main() -> None:
         print(json.dumps({
             "shape": c.shape, "sampling": c.sampling, "points": c.resolution, "noise": c.scale,
             "level": round(100 * level, 4), **{k: round(100 * v, 4) for k, v in readings.items()},
-            "repeat": bool(repeat), "cd_in": round(cd_in * 1e5, 3), "cd_1": round(cd1 * 1e5, 3),
+            "repeat": repeat is not None, "cd_in": round(cd_in * 1e5, 3), "cd_1": round(cd1 * 1e5, 3),
             "cd_auto": round(cd_auto * 1e5, 3)}), flush=True)
 
 

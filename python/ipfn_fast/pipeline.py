@@ -720,6 +720,29 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     return work, relative
 
 
+def _repeat_test(work: np.ndarray, level: float, normalization: Normalization | None,
+                 num_threads: int) -> tuple[float, Normalization] | None:
+    """``niters="auto"``'s test after a pass of the policy: the output ``work`` (``(M, 3)``
+    float64, input units) of a pass that used noise ``level`` (fraction of the network's
+    scale) gets another where its residual noise reads between ``AUTO_REPEAT_ABOVE`` and
+    ``AUTO_REPEAT_BELOW``, below ``AUTO_REPEAT_SHARE`` times ``level``, and ``level`` was
+    below ``AUTO_REPEAT_INPUT_BELOW``. Returns ``(residual std in input units, the
+    normalisation of that pass)``, or None for no pass."""
+    if not level < AUTO_REPEAT_INPUT_BELOW:
+        return None
+    from ipfn_fast.noise import estimate_noise
+
+    # The residual in input units, and relative to the scale the network sees.
+    # (A filtered output is smooth: the structure tests would read it as clean.)
+    residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
+                               structure_tests=False) * unit_sphere(work).scale)
+    norm = normalization or network_normalization(work, num_threads=num_threads)
+    relative = residual / norm.scale
+    if AUTO_REPEAT_ABOVE < relative < AUTO_REPEAT_BELOW and relative < AUTO_REPEAT_SHARE * level:
+        return residual, norm
+    return None
+
+
 def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: float = DEFAULT_SEED_K,
             niters: int | str = "auto", stitching: bool = True, device: str | torch.device | None = None,
             batch_size: int | None = None, num_threads: int = -1, progress: bool = False,
@@ -904,20 +927,13 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         # The whole policy again on its own output while the output still reads noisy: the
         # second pass re-estimates the (residual) noise, so it picks its own weights and
         # cap, and a clean output is left alone (README "External iterations").
-        from ipfn_fast.noise import estimate_noise
-
         work, level = run(work, noise=noise, niters=1)
         for _ in range(AUTO_MAX_PASSES - 1):
-            if not (policy and stitching and level < AUTO_REPEAT_INPUT_BELOW):
+            repeat = (_repeat_test(work, level, normalization, num_threads)
+                      if policy and stitching else None)
+            if repeat is None:
                 break
-            # The residual in input units, and relative to the scale the network sees.
-            # (A filtered output is smooth: the structure tests would read it as clean.)
-            residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
-                                       structure_tests=False) * unit_sphere(work).scale)
-            norm = normalization or network_normalization(work, num_threads=num_threads)
-            if not (AUTO_REPEAT_ABOVE < residual / norm.scale < AUTO_REPEAT_BELOW
-                    and residual / norm.scale < AUTO_REPEAT_SHARE * level):
-                break
+            residual, norm = repeat
             # The pass sees the output at the scale just measured (computed once).
             work, level = run(work, noise=residual, niters=1, normalization=norm,
                               quadric_half=False)
