@@ -98,6 +98,21 @@
 #     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
 #     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
 #     --seed 7 --steps 40000 --ema 0.995 --raw-every 0 --shell-share 0.25 --shell-thickness 0.01,0.05
+# v0.13: the thin-walled quarter trades Poisson-disk 2 % for 1 %. v0.1 fine-tuned on run
+# v10_bal's data with it (runs/v15_lite_shell: v10_bal's command plus --raw-every 0
+# --shell-share 0.25 --shell-thickness 0.01,0.05; runs/v16_lite_shell_r2: the same with a
+# temporary option that capped a shell's noise at half its wall,
+# docs/results/shell_min_ratio_v013.patch) fell to 0.570-0.610, while v10_bal's command run
+# again with today's code (runs/v10_repro, --raw-every 0) gave its 0.563 (logs only). So
+# v14_shell went on without the shells as run v17_noshell: v14 resumed from its committed
+# step 4068 to step 4483 with the shells, then its checkpoint and log were copied to
+# runs/v17_noshell (v14_shell's files stay at step 4068; v17's log holds steps 4061-4480 of
+# the shell branch). It validates better (0.576 at step 5400) but is behind v14 on thin-walled
+# and CAD shapes (model card v0.13); choose between the lines before resuming. Resume with:
+#   RUN_DIR=runs/v17_noshell PRESET=medium LR=5e-4 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
+#     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
+#     --seed 7 --steps 40000 --ema 0.995 --raw-every 0
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
