@@ -643,6 +643,15 @@ def test_cli_runs_validates_and_exports(tiny_mesh, tmp_path, capsys):
 
     model = ipfn_fast.load_model(weights)
     assert model.config == config_from_preset("lite")
+    # The best validation's weights load as weights too, equal to best.safetensors' tensors.
+    best = ipfn_fast.load_model(out / "best_weights.safetensors")
+    assert best.config == config_from_preset("lite")
+    held = read_checkpoint(out / "best.safetensors")[0]
+    for name, tensor in best.state_dict().items():
+        torch.testing.assert_close(tensor, held[f"model.{name}"], rtol=0, atol=0)
+    from ipfn_fast.weights import read_model_info
+
+    assert read_model_info(out / "best_weights")["training"]["steps"] == 2
     # A moving average added on resume: validated beside the raw weights from then on.
     assert cli.main(["train", "--meshes", str(tiny_mesh), "--val", str(val_mesh), "--out",
                      str(out), "--preset", "lite", "--resolutions", "400", "--patch-size", "64",

@@ -95,7 +95,9 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     parser.add_argument("--device", default=None, help="cpu (default) or cuda")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--export", default=None, help="write final weights here (.safetensors)")
+    parser.add_argument("--export", default=None,
+                        help="write final weights here (.safetensors); the best validation's "
+                             "are always in OUT/best_weights.safetensors")
     parser.add_argument("--no-progress", action="store_true")
     return parser
 

@@ -183,7 +183,8 @@ class Trainer:
         train_config: data and optimisation settings.
         bank: training clouds.
         run_dir: ``checkpoint.safetensors`` (resumable), ``best.safetensors`` (best
-            validation score), ``log.csv``.
+            validation score, a checkpoint) and ``best_weights.safetensors`` + ``.json``
+            (the same weights for :func:`ipfn_fast.load_model`), ``log.csv``.
         val_banks: ``{sampling: CloudBank}`` of clean validation clouds for the samplings
             of ``train_config.val_settings``.
         device: where the network and the loss run (patches are built on the CPU).
@@ -415,6 +416,13 @@ class Trainer:
 
     def export(self, path: str | Path, extra: dict | None = None) -> None:
         """Write the :meth:`evaluation_weights` alone with :func:`ipfn_fast.save_model`."""
+        with self.evaluation_weights() as model:
+            self._write_weights(model, path, extra)
+
+    def _write_weights(self, model: torch.nn.Module, path: str | Path,
+                       extra: dict | None = None) -> None:
+        """``model`` (the block's model of :meth:`evaluation_weights`) as loadable weights
+        (``path`` + its JSON) with this run's training facts."""
         from ipfn_fast.weights import save_model
 
         facts = {
@@ -429,8 +437,7 @@ class Trainer:
         facts.update(extra or {})
         if self.ema is not None:
             facts["ema"] = {"decay": self.config.ema_decay, "steps": self.ema_steps}
-        with self.evaluation_weights() as model:
-            save_model(model, path, training=facts)
+        save_model(model, path, training=facts)
 
     # -- the loop --------------------------------------------------------------------------
     def run(self, max_steps: int, max_seconds: float | None = None, progress: bool = True,
@@ -481,6 +488,8 @@ class Trainer:
                             if score < self.best_val:
                                 self.best_val = score
                                 self.save("best", model_only=True)
+                                # The same weights, loadable by load_model / --default-weights.
+                                self._write_weights(model, self.run_dir / "best_weights.safetensors")
                     val = score
                 if self.step % self.config.val_every == 0 or self.step % self.config.checkpoint_every == 0:
                     self.save()
