@@ -108,11 +108,19 @@
 # step 4068 to step 4483 with the shells, then its checkpoint and log were copied to
 # runs/v17_noshell (v14_shell's files stay at step 4068; v17's log holds steps 4061-4480 of
 # the shell branch). It validates better (0.576 at step 5400) but is behind v14 on thin-walled
-# and CAD shapes (model card v0.13); choose between the lines before resuming. Resume with:
+# and CAD shapes (model card v0.13); continued as v18_shell10 below. Resume with:
 #   RUN_DIR=runs/v17_noshell PRESET=medium LR=5e-4 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
 #     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
 #     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
 #     --seed 7 --steps 40000 --ema 0.995 --raw-every 0
+# v0.14: run v18_shell10, v17_noshell from its committed step 5809 with a tenth of the clouds
+# thin-walled (its checkpoint and log copied to runs/v18_shell10; v17's files stay at step
+# 5809), in float32 (auto) on a CPU without AVX512-BF16: best 0.567 at step 6800, checkpoint of
+# step 7001 committed. Resume with:
+#   RUN_DIR=runs/v18_shell10 PRESET=medium LR=5e-4 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
+#     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
+#     --seed 7 --steps 40000 --ema 0.995 --raw-every 0 --shell-share 0.1 --shell-thickness 0.01,0.05
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
