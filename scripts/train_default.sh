@@ -121,6 +121,10 @@
 #     VAL_EVERY=200 PATIENCE=3 HOURS=2 scripts/train_default.sh --k 16 --sigma-range 0.005,0.025 \
 #     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
 #     --seed 7 --steps 40000 --ema 0.995 --raw-every 0 --shell-share 0.1 --shell-thickness 0.01,0.05
+# v0.15: the same command resumed from step 7001, bf16 (auto) on an AVX512-BF16 CPU, 1.42 s per
+# step; the plateau rule halved the lr to 3.125e-5 at step 7600; best 0.5592 at step 10800
+# (v0.1: 0.5634), behind v0.1 on the evaluation meshes (docs/model_card_history.md "v0.15");
+# checkpoint of step 11200 committed. Resume with the v0.14 command above.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
