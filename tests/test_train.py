@@ -60,6 +60,48 @@ def test_loss_is_zero_on_the_clean_surface_and_positive_off_it():
     assert float(loss) == pytest.approx(3 * 0.05**2, rel=1e-5)
 
 
+def test_plane_target_keeps_the_offset_across_the_surface_only():
+    """target="plane": a point above a sampled plane is asked to move straight down onto it,
+    not to the nearest sample (which is off along the plane by up to half the spacing);
+    at an edge, and along one row of a scan, the nearest sample stays the target."""
+    from ipfn_fast.train.loss import plane_targets
+
+    g = np.random.default_rng(3)
+    grid = np.stack(np.meshgrid(np.linspace(-1, 1, 30), np.linspace(-1, 1, 30)), -1)
+    plane = np.concatenate([grid.reshape(-1, 2), np.zeros((900, 1))], 1)
+    queries = np.concatenate([g.uniform(-0.8, 0.8, (50, 2)), g.normal(0, 0.02, (50, 1))], 1)
+    q = torch.tensor(queries[None], dtype=torch.float32)
+    c = torch.tensor(plane[None], dtype=torch.float32)
+    out = plane_targets(q, c).numpy()[0]
+    np.testing.assert_allclose(out[:, :2], queries[:, :2], atol=1e-5)  # no move along it
+    np.testing.assert_allclose(out[:, 2], 0, atol=1e-5)  # all the way across it
+    nearest = T.adaptive_loss([c[:, :1].expand(1, 50, 3)], q, c, torch.full((1, 50), 0.02),
+                              np.zeros(1), np.random.default_rng(0))[0]
+    planar = T.adaptive_loss([torch.from_numpy(out[None])], q, c, torch.full((1, 50), 0.02),
+                             np.zeros(1), np.random.default_rng(0), target="plane")[0]
+    assert float(planar) == pytest.approx(0.0, abs=1e-10) and float(nearest) > 0
+    # A cube's edge (two faces in one neighbourhood) and a single scan row: nearest point.
+    axis = np.linspace(-1, 1, 29)
+    floor = [(x, y, 0.0) for x in axis[axis <= 0] for y in axis]
+    wall = [(0.0, y, z) for z in axis[axis > 0] for y in axis]
+    edge = np.array(floor + wall)
+    probe = torch.tensor([[[0.004, 0.0, 0.003]]], dtype=torch.float32)
+    cloud = torch.tensor(edge[None], dtype=torch.float32)
+    np.testing.assert_array_equal(plane_targets(probe, cloud).numpy(),
+                                  T.loss._nearest_in_batch(probe, cloud).numpy())
+    row = torch.tensor(np.stack([np.linspace(-1, 1, 200), np.zeros(200), np.zeros(200)], 1)[None],
+                       dtype=torch.float32)
+    probe = torch.tensor([[[0.003, 0.02, 0.01]]], dtype=torch.float32)
+    np.testing.assert_array_equal(plane_targets(probe, row).numpy(),
+                                  T.loss._nearest_in_batch(probe, row).numpy())
+    with pytest.raises(ValueError, match="target"):
+        T.TrainConfig(target="mesh")
+    with pytest.raises(ValueError, match="target"):
+        T.adaptive_loss([q], q, c, torch.full((1, 50), 0.02), np.zeros(1),
+                        np.random.default_rng(0), target="mesh")
+    assert T.TrainConfig.from_dict(T.TrainConfig(target="plane").to_dict()).target == "plane"
+
+
 def test_noise_balance_gives_low_noise_patches_a_say():
     """loss_balance="noise": each patch's loss over its input noise energy (floored)."""
     from ipfn_fast.train.loss import noise_balance
@@ -281,11 +323,12 @@ def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
         assert torch.equal(trainer.model(noisy), noisy)
 
 
-@pytest.mark.parametrize("balance", ["none", "noise"])
-def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path, balance):
+@pytest.mark.parametrize("balance,target", [("none", "nearest"), ("noise", "nearest"),
+                                            ("noise", "plane")])
+def test_a_few_steps_reduce_the_loss(tiny_mesh, tmp_path, balance, target):
     torch.set_num_threads(1)
     trainer = _trainer(tiny_mesh, tmp_path, identity_start=False, clean_share=0.0,
-                       loss_balance=balance)
+                       loss_balance=balance, target=target)
     losses = [trainer.train_step()[0] for _ in range(40)]
     assert np.mean(losses[-8:]) < 0.7 * np.mean(losses[:8])
 

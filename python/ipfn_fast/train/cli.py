@@ -45,6 +45,10 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--patience", type=int, default=10,
                         help="ReduceLROnPlateau patience, in validations")
     parser.add_argument("--loss", choices=["adaptive", "fixed"], default="adaptive")
+    parser.add_argument("--target", choices=["nearest", "plane"], default="nearest",
+                        help="the clean target of a point: its nearest clean point (paper) "
+                             "or that point's tangent plane (only the noise across the "
+                             "surface is learnt)")
     parser.add_argument("--loss-balance", choices=["none", "noise"], default="none",
                         help="noise: divide each patch's loss by its input noise energy, so "
                              "that low-noise and clean patches are learnt too (none: paper)")
@@ -180,7 +184,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     weights = TrainConfig().sampling_weights
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
                                plateau_patience=args.patience, precision=args.precision,
-                               loss=args.loss, loss_balance=args.loss_balance,
+                               loss=args.loss, target=args.target,
+                               loss_balance=args.loss_balance,
                                balance_floor=args.balance_floor,
                                freeze_norm=args.freeze_norm,
                                norm_batches=(args.norm_batches if args.norm_batches is not None

@@ -60,6 +60,11 @@ class TrainConfig:
             (one thickness per mesh and resolution, drawn by the bank).
         scale_range: random scale augmentation.
         loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
+        target: what a clean target (the last IterationModule's, or every one's with
+            ``loss="fixed"``) asks of a point: "nearest" (the paper: the nearest clean
+            point) or "plane" (the point moved onto the tangent plane of its nearest clean
+            point: only the noise across the surface is a target, not the sample spacing
+            along it; see :func:`ipfn_fast.train.loss.plane_targets`).
         loss_balance: "none" (the paper's mean over patches) or "noise": each patch's loss
             divided by its input noise energy (``sigma0^2 + balance_floor^2``, see
             :func:`ipfn_fast.train.loss.noise_balance`), so that low-noise and clean
@@ -111,6 +116,7 @@ class TrainConfig:
     shell_thickness: tuple[float, float] = (0.01, 0.05)
     scale_range: tuple[float, float] = (0.8, 1.2)
     loss: str = "adaptive"
+    target: str = "nearest"
     loss_balance: str = "none"
     balance_floor: float = 0.002
     freeze_norm: bool = False
@@ -133,6 +139,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.loss not in ("adaptive", "fixed"):
             raise ValueError(f"loss must be 'adaptive' or 'fixed', got {self.loss!r}")
+        if self.target not in ("nearest", "plane"):
+            raise ValueError(f"target must be 'nearest' or 'plane', got {self.target!r}")
         if self.loss_balance not in ("none", "noise"):
             raise ValueError(f"loss_balance must be 'none' or 'noise', got {self.loss_balance!r}")
         if not self.balance_floor > 0:

@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["adaptive_loss", "noise_balance", "target_sigmas"]
+__all__ = ["adaptive_loss", "noise_balance", "plane_targets", "target_sigmas"]
+
+#: Clean neighbours of a clean point whose plane gives its tangent plane.
+PLANE_K = 8
+#: Largest surface variation (smallest eigenvalue over the sum, of the PLANE_K points'
+#: covariance) for which a clean point's neighbours count as a plane; above it (an edge,
+#: a corner, a thin wall's two faces) the target stays the nearest clean point.
+PLANE_MAX_VARIATION = 0.02
+#: Least ratio of the middle to the largest eigenvalue: below it the neighbours lie along
+#: a line (one row of a scan-line sample) and give no plane; the nearest point is kept.
+PLANE_MIN_SPREAD = 0.05
 
 
 def noise_balance(sigma0: np.ndarray, floor: float, reference: float = 0.01) -> np.ndarray:
@@ -60,10 +70,52 @@ def _nearest_in_batch(queries: torch.Tensor, targets: torch.Tensor) -> torch.Ten
     return targets.gather(1, index.unsqueeze(-1).expand(-1, -1, 3))
 
 
+def plane_targets(queries: torch.Tensor, clean: torch.Tensor, k: int = PLANE_K,
+                  max_variation: float = PLANE_MAX_VARIATION) -> torch.Tensor:
+    """Every query point moved onto the tangent plane of its nearest clean point.
+
+    The paper's clean target, the nearest clean point, is off the query's own surface
+    position by up to half the sample spacing along the surface: at 10K points that is
+    about twice the noise at 1 %, and no network can predict it from the noisy patch, so it
+    is noise in every gradient. The tangent plane keeps what can be learnt (the offset
+    across the surface) and drops the spacing. The plane of a clean point is the least-
+    squares plane of its ``k`` nearest clean neighbours (itself included); where those
+    are not planar (surface variation above ``max_variation``: an edge, a corner, two
+    faces of a thin wall) or lie along a line (``PLANE_MIN_SPREAD``: one row of a scan)
+    the target is the nearest clean point, as in the paper.
+
+    ``queries (B, N, 3)``, ``clean (B, M, 3)`` -> ``(B, N, 3)``, no gradient (a constant
+    of the loss, like :func:`_nearest_in_batch`'s match); float32.
+    """
+    from ipfn_fast.ops import KDTree
+
+    with torch.no_grad():
+        q = queries.detach().float().cpu().numpy()
+        c = clean.detach().float().cpu().numpy()
+        threads = torch.get_num_threads()
+        out = np.empty_like(q)
+        for b in range(len(q)):
+            tree = KDTree(c[b], threads)
+            nearest, _ = tree.nearest(q[b])
+            hood, _ = tree.query(c[b], min(k, len(c[b])))
+            local = c[b][hood] - c[b][hood].mean(axis=1, keepdims=True)  # (M, k, 3)
+            values, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", local, local))
+            normals = vectors[:, :, 0]  # the smallest eigenvalue's direction, (M, 3)
+            variation = values[:, 0] / np.maximum(values.sum(axis=1), 1e-30)
+            anchor = c[b][nearest]
+            n = normals[nearest]
+            offset = np.einsum("ij,ij->i", q[b] - anchor, n)
+            on_plane = q[b] - offset[:, None] * n
+            spread = values[:, 1] / np.maximum(values[:, 2], 1e-30)
+            planar = ((variation <= max_variation) & (spread >= PLANE_MIN_SPREAD))[nearest, None]
+            out[b] = np.where(planar, on_plane, anchor)
+    return torch.from_numpy(out).to(queries.device)
+
+
 def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch.Tensor,
                   weights: torch.Tensor, sigma0: np.ndarray, rng: np.random.Generator,
-                  loss: str = "adaptive", balance: np.ndarray | None = None
-                  ) -> tuple[torch.Tensor, list[float]]:
+                  loss: str = "adaptive", balance: np.ndarray | None = None,
+                  target: str = "nearest") -> tuple[torch.Tensor, list[float]]:
     r"""Loss with adaptive ground truth, :math:`L_a = \sum_t L^{(t)}` (SPEC section 4).
 
     :math:`L^{(t)} = \sum_i w_i \| d_i^{(t)} - (NN(x_i^{(t-1)}, Y^{(t)}) - x_i^{(t-1)}) \|^2`
@@ -81,10 +133,15 @@ def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch
         loss: "adaptive" or "fixed" (:math:`L_b`: Y at every t).
         balance: optional ``(B,)`` factor of each patch's loss (:func:`noise_balance`);
             None = the paper's plain mean.
+        target: for the modules whose target is Y itself (the last; every one with
+            ``loss="fixed"``): "nearest" (the paper's :math:`NN(x, Y)`) or "plane"
+            (:func:`plane_targets`); the noisy targets of the other modules are the paper's.
 
     Returns:
         The scalar loss and the per-module values (floats).
     """
+    if target not in ("nearest", "plane"):
+        raise ValueError(f"target must be 'nearest' or 'plane', got {target!r}")
     sigmas = target_sigmas(np.asarray(sigma0, dtype=np.float64), len(outputs), loss)
     previous = noisy
     total = noisy.new_zeros((), dtype=torch.float32)
@@ -93,14 +150,17 @@ def adaptive_loss(outputs: list[torch.Tensor], noisy: torch.Tensor, clean: torch
     per_module = []
     for x_t, sigma_t in zip(outputs, sigmas):
         x_t = x_t.float()
-        if np.any(sigma_t > 0):
+        clean_target = not np.any(sigma_t > 0)
+        if not clean_target:
             # Drawn on the CPU from the seeded generator: the same targets on every device.
             xi = torch.from_numpy(rng.standard_normal(clean.shape).astype(np.float32)).to(clean.device)
             sigma = torch.from_numpy(sigma_t.astype(np.float32)).to(clean.device)
-            target = clean + sigma[:, None, None] * xi
+            noisy_clean = clean + sigma[:, None, None] * xi
+            matched = _nearest_in_batch(previous, noisy_clean)
+        elif target == "plane":
+            matched = plane_targets(previous, clean)
         else:
-            target = clean
-        matched = _nearest_in_batch(previous, target)
+            matched = _nearest_in_batch(previous, clean)
         per_patch = (weights * (x_t - matched).pow(2).sum(-1)).sum(-1)
         module_loss = (per_patch if factor is None else per_patch * factor).mean()
         total = total + module_loss

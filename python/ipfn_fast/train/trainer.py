@@ -253,7 +253,7 @@ class Trainer:
         balance = (noise_balance(sigma0, self.config.balance_floor)
                    if self.config.loss_balance == "noise" else None)
         loss, per_module = adaptive_loss(outputs, noisy, clean, weights, sigma0, rng,
-                                         self.config.loss, balance)
+                                         self.config.loss, balance, self.config.target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
