@@ -125,6 +125,16 @@
 # step; the plateau rule halved the lr to 3.125e-5 at step 7600; best 0.5592 at step 10800
 # (v0.1: 0.5634), behind v0.1 on the evaluation meshes (docs/model_card_history.md "v0.15");
 # checkpoint of step 11200 committed. Resume with the v0.14 command above.
+# v0.16: the same command resumed from step 11200 (best 0.5577 at step 11600, level with v0.1
+# on every evaluation: docs/model_card_history.md "v0.16"); checkpoint committed. Resume with
+# the v0.14 command above. Beside it, the tangent-plane target against the paper's (logs
+# only, docs/results/plane_target_v016.txt), ARM = nearest or plane:
+#   RUN_DIR=runs/v19_target_ARM PRESET=lite LR=3e-5 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=100 PATIENCE=3 INIT_FROM=python/ipfn_fast/weights/default.safetensors \
+#     scripts/train_default.sh --sigma-range 0.005,0.02 --range-noise-share 0 --low-share 0 \
+#     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
+#     --steps 300 --ema 0.995 --raw-every 0 --threads 1 --target ARM
+#   (runs/v20_scratch_ARM: the same with LR=5e-4, no INIT_FROM, --steps 700)
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
