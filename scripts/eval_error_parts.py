@@ -40,7 +40,8 @@ UNRESOLVED = "cycloidal"
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--meshes", default=str(ROOT.parent / "shared/data/meshes"))
-    parser.add_argument("--shapes", default=SHAPES, help="comma-separated mesh stems")
+    parser.add_argument("--shapes", default=SHAPES,
+                        help="comma-separated mesh stems, or train / all (as eval_guard.py)")
     parser.add_argument("--resolution", type=int, default=10000)
     parser.add_argument("--noise", default="0.01,0.02", help="Gaussian stds, share of radius")
     parser.add_argument("--methods", default="ipfn", help="ipfn and/or jet")
@@ -53,18 +54,13 @@ def main() -> int:
                         help="points of the uniform mesh sample the projection reads")
     args = parser.parse_args()
 
+    from eval_guard import select_meshes  # this folder: run as a script
     from ipfn_fast import _core
     from ipfn_fast.evaluate import evaluation_clouds, ipfn_method, jet_method, parse_noise_specs
     from ipfn_fast.metrics import chamfer_distance, point_to_mesh_pointwise
     from ipfn_fast.sampling import sample_surface
 
-    folder = Path(args.meshes)
-    meshes = []
-    for stem in [s for s in args.shapes.split(",") if s]:
-        found = sorted(p for p in folder.glob(stem + ".*") if p.is_file())
-        if not found:
-            raise SystemExit(f"error: --shapes: no mesh named {stem!r} in {folder}")
-        meshes.append(found[0])
+    meshes = select_meshes(Path(args.meshes), args.shapes)
     try:
         specs = parse_noise_specs([f"gaussian:{s}" for s in args.noise.split(",") if s])
     except ValueError as error:
