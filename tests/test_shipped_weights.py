@@ -232,10 +232,12 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
     assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
     # The second pass is denoise on the first pass's output, given that residual, without
-    # the quadric half and the kurtosis share (which only a first pass takes).
+    # the quadric half, the kurtosis share and the coherence step (which only a first
+    # pass decides).
     with monkeypatch.context() as m:
         m.setattr(pipeline, "QUADRIC_BELOW", 0.0)
         m.setattr(pipeline, "STRUCTURE_KURTOSIS_BELOW", 0.0)
+        m.setattr(pipeline, "COHERENCE_BELOW", 0.0)
         np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
     passes.clear()
     light = add_noise(clean, "gaussian", 0.003, seed=8)
@@ -362,6 +364,63 @@ def test_project_on_normals_keeps_only_the_normal_component():
         np.testing.assert_allclose(got, expect, atol=2e-5)
     with pytest.raises(ValueError, match="before .* and after .* must hold the same number"):
         project_on_normals(plane, after[:10])
+
+
+def test_coherence_revert_takes_back_shared_moves_and_keeps_noise_removal():
+    """A move that every neighbour makes too is bias, and is taken back; independent moves
+    (removed noise) are kept; moves only ever get shorter."""
+    from ipfn_fast.pipeline import coherence_revert
+
+    rng = np.random.default_rng(1)
+    plane = np.c_[rng.uniform(-1, 1, (3000, 2)), np.zeros(3000)]
+    np.testing.assert_array_equal(coherence_revert(plane, plane + [0, 0, 0.05]), plane)
+    noise = plane + np.c_[np.zeros((3000, 2)), rng.normal(0, 0.01, 3000)]
+    kept = coherence_revert(plane, noise)
+    assert np.abs(kept - noise)[:, 2].mean() < 0.1 * np.abs(noise - plane)[:, 2].mean()
+    # Half of the plane also shifted as one: that half comes back, the other keeps its moves.
+    mix = noise.copy()
+    left = plane[:, 0] < 0
+    mix[left, 2] += 0.05
+    out = coherence_revert(plane, mix)
+    inside = plane[:, 0] < -0.2
+    assert abs(out[inside, 2].mean()) < 0.005
+    assert np.abs(out[~left, 2]).mean() > 0.85 * np.abs(mix[~left, 2]).mean()
+    assert (np.linalg.norm(out - plane, axis=1)
+            <= np.linalg.norm(mix - plane, axis=1) * (1 + 1e-12)).all()
+    np.testing.assert_array_equal(coherence_revert(plane, mix, chunk=100), out)
+    np.testing.assert_array_equal(coherence_revert(plane[:10], mix[:10]), mix[:10])
+
+
+def test_auto_policy_ends_with_the_coherence_step_where_the_noise_is_low(surface,
+                                                                         monkeypatch):
+    """guard="auto" runs coherence_revert on clouds that read below 1.5 %, less on dense
+    clouds (as the quadric half), never above, and not with COHERENCE_BELOW = 0."""
+    from ipfn_fast import pipeline
+    from ipfn_fast.geometry import Normalization, network_normalization, unit_sphere
+
+    assert pipeline.coherence_below(0.6) == pipeline.coherence_below(0.3) == 0.015
+    assert pipeline.coherence_below(0.15) == pytest.approx(0.0075)
+    clean = surface[2]
+    radius = unit_sphere(clean).scale
+    noisy = add_noise(clean, "gaussian", 0.01, seed=5)
+    calls = []
+    revert = pipeline.coherence_revert
+    monkeypatch.setattr(pipeline, "coherence_revert",
+                        lambda *a, **kw: (calls.append(1), revert(*a, **kw))[1])
+    norm = network_normalization(noisy)
+    dense = Normalization(norm.center, norm.scale, 0.15 * norm.scale)
+    for level, normalization, expect in ((0.01, None, 1), (0.02, None, 0), (0.01, dense, 0)):
+        calls.clear()
+        ipfn_fast.denoise(noisy, noise=level * radius, niters=1, normalization=normalization)
+        assert len(calls) == expect, (level, normalization)
+    calls.clear()
+    with_step = ipfn_fast.denoise(noisy, noise=0.01 * radius, niters=1)
+    monkeypatch.setattr(pipeline, "COHERENCE_BELOW", 0.0)
+    without = ipfn_fast.denoise(noisy, noise=0.01 * radius, niters=1)
+    assert len(calls) == 1 and not np.array_equal(with_step, without)
+    # The step only shortens the policy's moves.
+    assert (np.linalg.norm(with_step - noisy, axis=1)
+            <= np.linalg.norm(without - noisy, axis=1) * (1 + 1e-9) + 1e-12).all()
 
 
 def test_quadric_half_steps_back_on_dense_clouds(surface, monkeypatch):

@@ -3,6 +3,8 @@ and exact one-file checkpoint resume."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -582,6 +584,13 @@ def test_init_from_weights_starts_a_new_run(tiny_mesh, tmp_path):
         other.init_weights_from(tmp_path / "w.safetensors")
     with pytest.raises(ValueError, match="k 8 != 16"):  # widening keeps k
         other.init_weights_from(tmp_path / "w.safetensors", widen=True)
+    # Another k: no weight depends on it, so the same weights load (and no widen is needed).
+    other_k = _trainer(tiny_mesh, tmp_path / "other_k", model=replace(TINY, k=TINY.k + 4))
+    other_k.init_weights_from(tmp_path / "w.safetensors")
+    assert other_k.init_from.endswith(f"(k {TINY.k} -> {TINY.k + 4})")
+    for (name, pa), (_, pb) in zip(source.model.state_dict().items(),
+                                   other_k.model.state_dict().items()):
+        assert torch.equal(pa, pb), name
     # --widen: a wider network starts from the narrower one's function.
     wider = config_from_preset("lite", k=8, encoder_widths=(8, 12), embed_dim=24,
                                decoder_widths=(12,))

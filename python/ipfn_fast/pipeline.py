@@ -172,6 +172,16 @@ RESIDUAL_QUERIES = 250
 AUTO_MAX_PASSES = 2
 #: Neighbours of the PCA normals of the projection.
 NORMAL_K = 16
+#: ``guard="auto"``: where the first pass read below this (the band the policy projects
+#: and caps), the finished output's moves are shortened by their neighbours' shared part
+#: (:func:`coherence_revert`): what is left there is bias (smoothed edges and small parts)
+#: more than noise. Scaled down for dense clouds as the quadric half is
+#: (:func:`coherence_below`): the neighbours then span little more than the noise, and
+#: the output's own left-over noise reads as a shared move. 0 turns it off (evaluation
+#: scripts compare both).
+COHERENCE_BELOW = AUTO_GUARD_BELOW
+#: ... with this many neighbours, both for the mean move and for the sums of rho.
+COHERENCE_K = 16
 #: Neighbours of the quadric fits of :func:`structure_weights` (6 unknowns, 6 left over).
 NORMAL_K_STRUCTURE = 12
 
@@ -568,6 +578,15 @@ def quadric_half_below(patch_radius: float) -> float:
     return QUADRIC_BELOW * min(1.0, max(float(patch_radius), 0.0) / QUADRIC_PATCH_RADIUS)
 
 
+def coherence_below(patch_radius: float) -> float:
+    """The noise std (fraction of the network's radius) below which ``guard="auto"`` ends
+    with :func:`coherence_revert`, for a cloud whose median 1000-point patch has radius
+    ``patch_radius`` (network units): ``COHERENCE_BELOW`` (1.5 %) for patches of
+    ``QUADRIC_PATCH_RADIUS`` (0.3) and wider, proportionally less for denser clouds. The
+    same ratio of noise to spacing as :func:`quadric_half_below`."""
+    return COHERENCE_BELOW * min(1.0, max(float(patch_radius), 0.0) / QUADRIC_PATCH_RADIUS)
+
+
 def auto_bound(relative_noise: float) -> float:
     """The farthest a point moves under ``guard="auto"`` in one pass, in noise stds, for a
     noise std ``relative_noise`` below ``AUTO_GUARD_BELOW`` (fraction of the network's
@@ -609,6 +628,58 @@ def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
                                     ops._threads(num_threads))
 
 
+def coherence_revert(before: np.ndarray, after: np.ndarray, k: int = COHERENCE_K,
+                     num_threads: int = -1, chunk: int = 1 << 16) -> np.ndarray:
+    """``after`` with each point's move ``d_i`` from ``before`` shortened by the share of it
+    that its neighbours make too: ``after_i - w_i d_i`` with ``w_i = clip(rho_i, 0, 1)``,
+    ``rho_i = sum_S <d_j, m_j> / sum_S |d_j|^2`` over ``S`` = i and its ``k`` nearest
+    neighbours in ``after``, ``m_j`` the mean move of j's ``k`` neighbours. ``(N, 3)`` in
+    (any units, any float dtype) and float64 out; N > k, else a copy of ``after``.
+
+    Why: a filter's move is ``d = e - n`` (n the noise it removes, e the error it leaves).
+    Noise is independent from point to point, so the neighbours' mean move is about ``e``,
+    and ``<d, e> / |d|^2`` is the share of the move that only adds the error ``e``
+    (bias: a smoothed edge, a flattened part), which is also the share that minimises the
+    squared error of ``after - w d`` (``|(1 - w) e + w n|^2``). Where the filter only
+    removed noise (``e`` small, or ``e`` itself left-over noise, so that ``d`` is its
+    high-pass part) ``rho`` is about 0 or negative and nothing changes. The neighbours
+    are taken in ``after``, not in the noisy ``before``: there, points whose noise is alike
+    are nearer each other, which reads shared noise as a shared move (README "Do no harm":
+    neighbours in the input helped more at 0.75-1 % noise and cost up to 11 % at 1.5 %)."""
+    after64 = np.asarray(after, dtype=np.float64)
+    before64 = np.asarray(before, dtype=np.float64)
+    n = after64.shape[0]
+    k = int(k)
+    if n <= k:
+        return after64.copy()
+    # The statistics in float32 and one int32 kNN; the gathers run in chunks, so that their
+    # (chunk, k, 3) arrays stay bounded (peak RSS +0.15 GB at 1M points, 5 s on 2 shared
+    # cores; 0.1 s at 50K); the result in float64 from the inputs, so that a full
+    # take-back is exact.
+    pts = np.ascontiguousarray(after64, dtype=np.float32)
+    tree = ops.KDTree(pts, num_threads)
+    neighbours = np.empty((n, k), dtype=np.int32)
+    move = np.empty((n, 3), dtype=np.float32)
+    for s in range(0, n, chunk):
+        neighbours[s:s + chunk] = tree.query(pts[s:s + chunk], k + 1)[0][:, 1:]
+        move[s:s + chunk] = after64[s:s + chunk] - before64[s:s + chunk]
+    del tree, pts
+    den = np.einsum("ij,ij->i", move, move, dtype=np.float64)
+    num = np.empty(n)
+    for s in range(0, n, chunk):
+        mean = move[neighbours[s:s + chunk]].mean(axis=1)
+        num[s:s + chunk] = np.einsum("ij,ij->i", move[s:s + chunk], mean, dtype=np.float64)
+    out = np.empty_like(after64)
+    for s in range(0, n, chunk):
+        nb = neighbours[s:s + chunk]
+        total = den[s:s + chunk] + den[nb].sum(axis=1)
+        rho = (num[s:s + chunk] + num[nb].sum(axis=1)) / np.maximum(total, 1e-300)
+        share = np.clip(rho, 0.0, 1.0)[:, None]
+        out[s:s + chunk] = after64[s:s + chunk] - share * (after64[s:s + chunk]
+                                                           - before64[s:s + chunk])
+    return out
+
+
 def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,
                   stitching: bool, weight_support: float, device: torch.device,
                   batch_size: int | None, num_threads: int, progress: bool,
@@ -631,12 +702,13 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
                    seed_k: float, stitching: bool, weight_support: float,
                    device: torch.device, batch_size: int | None, num_threads: int,
                    progress: bool, precision: str, fast: bool,
-                   quadric_half: bool = True) -> tuple[np.ndarray, float]:
+                   quadric_half: bool = True) -> tuple[np.ndarray, float, bool]:
     """``niters`` passes of :func:`denoise` over the finite, non-outlier rows ``work``
     (``(M, 3)`` float64, input units) with one decision of the policy: the noise estimate,
     the weights, the projection and the cap are chosen once, before the first pass.
-    Returns the filtered rows and the noise level the decision used (fraction of the
-    network's scale; 0 where no level was needed)."""
+    Returns the filtered rows, the noise level the decision used (fraction of the
+    network's scale; 0 where no level was needed) and whether the policy's last step
+    (:func:`coherence_revert`, below :func:`coherence_below`) applies to this cloud."""
     # The do-no-harm policy needs the noise level before the weights are chosen.
     sigma = 0.0  # the noise std in the units of the points
     if policy or (guard is not None and guard != "auto"):
@@ -676,13 +748,15 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     structure = (policy and project and stitching and relative > 0
                  and work.shape[0] >= NORMAL_K_STRUCTURE)
     quadrics = structure and quadric_half and relative < QUADRIC_BELOW
-    if quadrics:  # ... and only as far as the cloud's density allows
+    revert = policy and project and stitching and 0 < relative < COHERENCE_BELOW
+    if quadrics or revert:  # ... and only as far as the cloud's density allows
         if first_norm.patch_radius:  # measured once for the whole cloud (or a tiled run's)
             patch_radius = first_norm.patch_radius / first_norm.scale
         else:
             patch_radius = median_patch_radius(first_norm.apply(work), DENSITY_PATCH,
                                                num_threads=num_threads)
-        quadrics = relative < quadric_half_below(patch_radius)
+        quadrics = quadrics and relative < quadric_half_below(patch_radius)
+        revert = revert and relative < coherence_below(patch_radius)
     for it in range(int(niters)):
         if normalization is None and it > 0:
             unit, norm = normalize(work, num_threads)
@@ -717,7 +791,7 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
             moved = (1.0 - weight) * moved + weight * smoothed
         work = moved
 
-    return work, relative
+    return work, relative, revert
 
 
 def _repeat_test(work: np.ndarray, level: float, normalization: Normalization | None,
@@ -827,8 +901,11 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             where quadrics over 24 neighbours leave residuals of kurtosis 1.8 or less on
             average: two sheets or facets rather than noise), and averaged with the
             move onto that quadric (:func:`local_quadrics`, ``QUADRIC_SHARE``, capped at
-            no less than 1.5 stds times the same share);
-            noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A
+            no less than 1.5 stds times the same share); after the last pass, each move
+            is shortened by the share of it that its neighbours make too
+            (:func:`coherence_revert`: bias, such as smoothed edges and flattened parts,
+            rather than removed noise), below :func:`coherence_below` (1.5 %, less for
+            dense clouds); noisier clouds get the network's output as is. With any other ``model``, "auto" is no guard. A
             number c > 0: no point moves farther than c times the estimated std (no
             projection, any model). None: the network's output as is. Measured on the
             development split (README "Do no harm"): at noise 0 the mean move is at most
@@ -921,13 +998,14 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         stitching=stitching, weight_support=float(weight_support), device=device,
         batch_size=batch_size, num_threads=num_threads, progress=progress,
         precision=precision, fast=fast)
+    start = work
     if niters != "auto":
-        work, _ = run(work, noise=noise, niters=int(niters))
+        work, _, revert = run(work, noise=noise, niters=int(niters))
     else:
         # The whole policy again on its own output while the output still reads noisy: the
         # second pass re-estimates the (residual) noise, so it picks its own weights and
         # cap, and a clean output is left alone (README "External iterations").
-        work, level = run(work, noise=noise, niters=1)
+        work, level, revert = run(work, noise=noise, niters=1)
         for _ in range(AUTO_MAX_PASSES - 1):
             repeat = (_repeat_test(work, level, normalization, num_threads)
                       if policy and stitching else None)
@@ -935,8 +1013,10 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                 break
             residual, norm = repeat
             # The pass sees the output at the scale just measured (computed once).
-            work, level = run(work, noise=residual, niters=1, normalization=norm,
-                              quadric_half=False)
+            work, level, _ = run(work, noise=residual, niters=1, normalization=norm,
+                                 quadric_half=False)
+    if revert:  # decided by the first pass, applied to the moves of all of them
+        work = coherence_revert(start, work, num_threads=num_threads)
 
     result = pts64.copy()
     result[keep] = work

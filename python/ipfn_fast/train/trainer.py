@@ -368,8 +368,9 @@ class Trainer:
     def init_weights_from(self, weights: str | Path, widen: bool = False) -> None:
         """Start a new run from the weights of a model file (``.safetensors`` of
         :func:`ipfn_fast.save_model` or a checkpoint): a warm start. The architecture must
-        match except for the input scaling (``patch_radius``), which this run's config sets;
-        with ``widen`` it may also be narrower (same T, k and layer counts), and the run
+        match except for the input scaling (``patch_radius``), which this run's config sets,
+        and the graphs' ``k`` (no weight depends on it: the same weights at another k); with
+        ``widen`` it may also be narrower (same T, k and layer counts), and the run
         starts from its function in this run's wider architecture
         (:func:`ipfn_fast.nn.widen.widen`, seeded by the run's seed).
 
@@ -393,14 +394,22 @@ class Trainer:
             source.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         mine = replace(self.model_config, preset="custom", patch_radius=None)
         theirs = replace(source.config, preset="custom", patch_radius=None)
-        if mine != theirs:
+        note = ""
+        if mine != theirs and replace(theirs, k=mine.k) == mine:
+            # Only the graphs' k differs: no weight depends on k (every edge shares one
+            # Linear, the max runs over any number of them), so the weights carry over and
+            # the run starts from a nearby function (v0.1 at k = 24 scores 2 % worse on
+            # the validation than at its own 16).
+            note = f" (k {theirs.k} -> {mine.k})"
+        elif mine != theirs:
             reason = can_widen(theirs, mine) if widen else "use widen to grow it"
             if reason is not None:
                 raise ValueError(f"{weights}: architecture {source.config} does not match "
                                  f"{self.model_config} ({reason})")
             source = widen_model(source, self.model_config, seed=self.config.seed)
+            note = " (widened)"
         self.model.load_state_dict(source.state_dict())
-        self.init_from = str(weights) + (" (widened)" if mine != theirs else "")
+        self.init_from = str(weights) + note
         self._reset_ema()
 
     def set_lr(self, lr: float) -> None:
