@@ -65,6 +65,11 @@ def main() -> int:
         meshes = select_meshes(args.meshes, ",".join(SHAPES) if args.shapes == "eval"
                                else args.shapes)
     samplings = [s.strip() for s in args.samplings.split(",") if s.strip()]
+    from ipfn_fast.sampling import SAMPLINGS
+
+    unknown = sorted(set(samplings) - set(SAMPLINGS)) or ([] if samplings else ["(none)"])
+    if unknown:
+        parser.error(f"--samplings: {', '.join(unknown)} not among {', '.join(SAMPLINGS)}")
     specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     rows = []
     threshold = getattr(pipeline, args.off)

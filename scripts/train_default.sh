@@ -135,6 +135,14 @@
 #     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
 #     --steps 300 --ema 0.995 --raw-every 0 --threads 1 --target ARM
 #   (runs/v20_scratch_ARM: the same with LR=5e-4, no INIT_FROM, --steps 700)
+# v0.17: v18_shell10 resumed from step 14015 to 15844 (best 0.5558 at step 15000, still behind
+# v0.1 on the evaluation meshes; checkpoint committed; resume with the v0.14 command above),
+# and run v21_lite_k24, v0.1 warm-started at k = 24 (log only, flattened at 0.570):
+#   RUN_DIR=runs/v21_lite_k24 PRESET=lite LR=5e-5 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=200 PATIENCE=3 HOURS=2.3 INIT_FROM=python/ipfn_fast/weights/default.safetensors \
+#     scripts/train_default.sh --k 24 --sigma-range 0.005,0.02 --range-noise-share 0 \
+#     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
+#     --seed 7 --steps 20000 --ema 0.995 --raw-every 0
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

@@ -389,6 +389,8 @@ def test_coherence_revert_takes_back_shared_moves_and_keeps_noise_removal():
             <= np.linalg.norm(mix - plane, axis=1) * (1 + 1e-12)).all()
     np.testing.assert_array_equal(coherence_revert(plane, mix, chunk=100), out)
     np.testing.assert_array_equal(coherence_revert(plane[:10], mix[:10]), mix[:10])
+    with pytest.raises(ValueError, match=r"before \(3000, 3\) and after \(10, 3\)"):
+        coherence_revert(plane, mix[:10])
 
 
 def test_auto_policy_ends_with_the_coherence_step_where_the_noise_is_low(surface,

@@ -648,6 +648,9 @@ def coherence_revert(before: np.ndarray, after: np.ndarray, k: int = COHERENCE_K
     neighbours in the input helped more at 0.75-1 % noise and cost up to 11 % at 1.5 %)."""
     after64 = np.asarray(after, dtype=np.float64)
     before64 = np.asarray(before, dtype=np.float64)
+    if after64.ndim != 2 or after64.shape[1:] != (3,) or before64.shape != after64.shape:
+        raise ValueError(f"before {before64.shape} and after {after64.shape} must both be "
+                         f"(N, 3) arrays of the same N")
     n = after64.shape[0]
     k = int(k)
     if n <= k:
