@@ -11,7 +11,7 @@ projection turned off, on clouds of the training meshes.
 The meshes are every ``--every``-th (from ``--offset``) of the 36 that are not evaluation meshes (sorted by
 name: a fixed rule, no picking), or ``--shapes eval`` (the 6 evaluation meshes) or a comma
 list of stems; Poisson-disk samples unless ``--samplings`` says more (the protocol's clouds,
-``ipfn_fast.evaluate.evaluation_clouds``). ``project`` is ``denoise(noisy)``; ``no project``
+``ipfn_fast.evaluate.evaluation_clouds``). ``defaults`` is ``denoise(noisy)``; ``no project``
 the same call with ``AUTO_GUARD_BELOW = 0`` (no projection onto normals, no cap, no quadric
 half; the weights are chosen as before), or with the threshold ``--off`` names set to 0
 (``QUADRIC_BELOW``: the projection and cap kept, the quadric half off; ``COHERENCE_BELOW``:
@@ -70,7 +70,10 @@ def main() -> int:
     unknown = sorted(set(samplings) - set(SAMPLINGS)) or ([] if samplings else ["(none)"])
     if unknown:
         parser.error(f"--samplings: {', '.join(unknown)} not among {', '.join(SAMPLINGS)}")
-    specs = [("gaussian", float(s)) for s in args.noise.split(",")]
+    try:
+        specs = [("gaussian", float(s)) for s in args.noise.split(",")]
+    except ValueError:
+        parser.error(f"--noise: comma-separated stds (fractions of the radius); got {args.noise!r}")
     rows = []
     threshold = getattr(pipeline, args.off)
     for c in evaluation_clouds(meshes, [args.resolution], specs, samplings):

@@ -575,7 +575,13 @@ def quadric_half_below(patch_radius: float) -> float:
     ``patch_radius`` (network units): ``QUADRIC_BELOW`` (0.75 %) for patches of
     ``QUADRIC_PATCH_RADIUS`` (0.3) and wider, proportionally less for denser clouds (0.375 %
     at 0.15, a typical 50K-point cloud)."""
-    return QUADRIC_BELOW * min(1.0, max(float(patch_radius), 0.0) / QUADRIC_PATCH_RADIUS)
+    return QUADRIC_BELOW * _density_share(patch_radius)
+
+
+def _density_share(patch_radius: float) -> float:
+    """``min(1, patch_radius / QUADRIC_PATCH_RADIUS)``: how far the low-noise steps reach on
+    a cloud this dense (1 for patches of 0.3 and wider, network units)."""
+    return min(1.0, max(float(patch_radius), 0.0) / QUADRIC_PATCH_RADIUS)
 
 
 def coherence_below(patch_radius: float) -> float:
@@ -584,7 +590,7 @@ def coherence_below(patch_radius: float) -> float:
     ``patch_radius`` (network units): ``COHERENCE_BELOW`` (1.5 %) for patches of
     ``QUADRIC_PATCH_RADIUS`` (0.3) and wider, proportionally less for denser clouds. The
     same ratio of noise to spacing as :func:`quadric_half_below`."""
-    return COHERENCE_BELOW * min(1.0, max(float(patch_radius), 0.0) / QUADRIC_PATCH_RADIUS)
+    return COHERENCE_BELOW * _density_share(patch_radius)
 
 
 def auto_bound(relative_noise: float) -> float:
@@ -656,9 +662,8 @@ def coherence_revert(before: np.ndarray, after: np.ndarray, k: int = COHERENCE_K
     if n <= k:
         return after64.copy()
     # The statistics in float32 and one int32 kNN; the gathers run in chunks, so that their
-    # (chunk, k, 3) arrays stay bounded (peak RSS +0.15 GB at 1M points, 5 s on 2 shared
-    # cores; 0.1 s at 50K); the result in float64 from the inputs, so that a full
-    # take-back is exact.
+    # (chunk, k, 3) arrays stay bounded (cost and memory: benches/bench_coherence.py); the
+    # result in float64 from the inputs, so that a full take-back is exact.
     pts = np.ascontiguousarray(after64, dtype=np.float32)
     tree = ops.KDTree(pts, num_threads)
     neighbours = np.empty((n, k), dtype=np.int32)
