@@ -276,7 +276,67 @@ def test_terraces_read_their_noise_where_the_small_fits_are_trusted(monkeypatch)
     for level in (0.0025, 0.005):
         noisy = terraces + rng.normal(0, level * radius, (n, 3))
         assert 0.8 * level < estimate_noise(noisy) < 1.25 * level, level
-        with monkeypatch.context() as m:  # the rule off: the balls' reading
+        with monkeypatch.context() as m:  # the rule off (and v0.18's): the balls' reading
             m.setattr(noise, "_SMALL_SIZE_FULL", -1.0)
             m.setattr(noise, "_SMALL_SIZE_EASED", -0.5)
+            m.setattr(noise, "_SIZED_BELOW", float("inf"))
             assert estimate_noise(noisy) > 1.35 * level, level
+
+
+def test_terraces_read_their_noise_where_the_balls_see_structure(monkeypatch):
+    """Deeper terraces (steps of 0.04 every 0.1) at noise the 12-point fits only read when
+    calibrated for their size (v0.18): the balls read the steps (1.3-1.4x the truth), the
+    size-calibrated reading (on a thinned cloud where the noise is large against the fits)
+    reads the noise, within 0.8-1.15x; without that rule the estimate stays high."""
+    from ipfn_fast import noise
+
+    for n, level in ((10000, 0.01), (40000, 0.0075)):
+        rng = np.random.default_rng(5)
+        xy = rng.uniform(-1, 1, (n, 2))
+        terraces = np.c_[xy, 0.04 * (np.sin(2 * np.pi * xy[:, 0] / 0.2) > 0)]
+        noisy = terraces + rng.normal(0, level * _radius(terraces), (n, 3))
+        assert 0.8 * level < estimate_noise(noisy) < 1.15 * level, (n, level)
+        with monkeypatch.context() as m:  # the rule off: v0.17's reading
+            m.setattr(noise, "_SIZED_BELOW", float("inf"))
+            assert estimate_noise(noisy) > 1.25 * level, (n, level)
+
+
+def test_sized_reading_thins_a_dense_cloud_and_leaves_smooth_surfaces_alone(monkeypatch):
+    """A unit sphere of 50K points at 1.5 % noise: the 12-point fits of the full cloud read
+    a share of their size above ``_SIZED_RELIABLE`` (where their reading no longer grows
+    with the noise), so the sized reading comes from a thinned cloud, within 0.85-1.15x the
+    truth; on this smooth surface it is not far enough below the balls' reading to be taken,
+    and the estimate is v0.17's."""
+    from ipfn_fast import noise
+    from ipfn_fast.geometry import unit_sphere
+
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(50000, 3))
+    noisy = d / np.linalg.norm(d, axis=1, keepdims=True) + rng.normal(0, 0.015, (50000, 3))
+    frame = unit_sphere(noisy)
+    unit = frame.apply(noisy).astype(np.float32)
+    truth = 0.015 / frame.scale
+    raw = noise._raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, -1)
+    assert noise._size_share(raw.small_q02 / raw.spacing) > noise._SIZED_RELIABLE
+    sized = noise._sized_reading(unit, raw, 1000, 0, -1)
+    assert sized is not None and 0.85 * truth < sized < 1.15 * truth
+    estimate = estimate_noise(noisy)
+    with monkeypatch.context() as m:
+        m.setattr(noise, "_SIZED_BELOW", float("inf"))
+        assert estimate_noise(noisy) == estimate
+    # Too few points to thin: no reading.
+    few = unit[:3000]
+    raw_few = noise._raw_noise_estimate(few, (0.1, 0.05), 0.25, 1000, 0, -1)
+    if noise._size_share(raw_few.small_q02 / raw_few.spacing) > noise._SIZED_RELIABLE:
+        assert noise._sized_reading(few, raw_few, 1000, 0, -1) is None
+
+
+def test_size_share_inverts_the_calibration():
+    """``_size_share`` solves r * c(r) = reading on the calibration table, and readings
+    beyond its top give its last ratio."""
+    from ipfn_fast import noise
+
+    for r in (0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45):
+        c = np.interp(r, noise._SIZED_RATIO, noise._SIZED_CAL)
+        assert noise._size_share(r * c) == pytest.approx(r, abs=2e-3)
+    assert noise._size_share(1.0) == noise._SIZED_RATIO[-1]

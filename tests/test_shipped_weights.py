@@ -387,10 +387,62 @@ def test_coherence_revert_takes_back_shared_moves_and_keeps_noise_removal():
     assert np.abs(out[~left, 2]).mean() > 0.85 * np.abs(mix[~left, 2]).mean()
     assert (np.linalg.norm(out - plane, axis=1)
             <= np.linalg.norm(mix - plane, axis=1) * (1 + 1e-12)).all()
-    np.testing.assert_array_equal(coherence_revert(plane, mix, chunk=100), out)
+    from ipfn_fast import _reference
+
+    np.testing.assert_allclose(out, _reference.coherence_revert_naive(plane, mix, chunk=100),
+                               rtol=0, atol=1e-7 * np.abs(mix - plane).max())
     np.testing.assert_array_equal(coherence_revert(plane[:10], mix[:10]), mix[:10])
     with pytest.raises(ValueError, match=r"before \(3000, 3\) and after \(10, 3\)"):
         coherence_revert(plane, mix[:10])
+
+
+def test_coherence_revert_in_rust_matches_the_numpy_reference():
+    """The Rust step against the former numpy body (_reference.coherence_revert_naive, its
+    moves and means in float32): the same neighbours, so only that rounding differs (a
+    share off by ~1e-7 of a move); every thread count gives the same bits."""
+    from ipfn_fast import _core, _reference
+    from ipfn_fast.pipeline import coherence_revert
+
+    rng = np.random.default_rng(4)
+    # A noisy unit sphere as the input, the smoothed sphere as the output, shuffled.
+    clean = rng.normal(size=(20000, 3))
+    clean /= np.linalg.norm(clean, axis=1, keepdims=True)
+    sphere = clean + rng.normal(0, 0.005, clean.shape)
+    smooth = clean * 1.0005 + rng.normal(0, 0.0005, clean.shape)
+    # A plane with half of it shifted as one on top of removed noise.
+    plane = np.c_[rng.uniform(-1, 1, (5000, 2)), np.zeros(5000)]
+    mix = plane + np.c_[np.zeros((5000, 2)), rng.normal(0, 0.01, 5000)]
+    mix[plane[:, 0] < 0, 2] += 0.05
+    for before, after in ((sphere, smooth), (plane, mix)):
+        expect = _reference.coherence_revert_naive(before, after)
+        got = coherence_revert(before, after, num_threads=1)
+        assert got.dtype == np.float64 and got.shape == after.shape
+        np.testing.assert_allclose(got, expect, rtol=0,
+                                   atol=1e-7 * np.abs(after - before).max())
+        # Some moves are taken back in part, so the comparison is not only of 0s and 1s.
+        share = np.linalg.norm(after - got, axis=1) / np.linalg.norm(after - before, axis=1)
+        assert ((share > 0.05) & (share < 0.95)).mean() > 0.05
+        for threads in (2, -1):
+            np.testing.assert_array_equal(coherence_revert(before, after, num_threads=threads),
+                                          got)
+    # float32 in, float64 out; k other than 16 against the reference too.
+    np.testing.assert_allclose(coherence_revert(plane.astype(np.float32), mix, k=5),
+                               _reference.coherence_revert_naive(plane.astype(np.float32),
+                                                                 mix, k=5),
+                               rtol=0, atol=1e-7)
+    # Bad shapes name both arguments, in the wrapper and in the binding.
+    for b, a in ((plane, mix[:10]), (plane[:, :2], mix[:, :2]), (plane, mix[None])):
+        with pytest.raises(ValueError, match=r"before \(.*\) and after \(.*\) must both be"):
+            coherence_revert(b, a)
+    for b, a in ((plane, mix[:10]), (plane[:, :2], mix[:, :2])):
+        with pytest.raises(ValueError, match=r"before \(.*\) and after \(.*\) must both be"):
+            _core.coherence_revert(np.ascontiguousarray(b), np.ascontiguousarray(a), 16)
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        coherence_revert(plane, mix, k=0)
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        _core.coherence_revert(plane, mix, 0)
+    with pytest.raises(ValueError, match="after must be finite"):
+        coherence_revert(plane, np.where(plane == plane.max(), np.nan, mix))
 
 
 def test_auto_policy_ends_with_the_coherence_step_where_the_noise_is_low(surface,

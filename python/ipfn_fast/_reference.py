@@ -127,6 +127,47 @@ def project_on_normals(before: np.ndarray, after: np.ndarray, k: int) -> np.ndar
     return before + (step * normal).sum(axis=1, keepdims=True) * normal
 
 
+def coherence_revert_naive(before: np.ndarray, after: np.ndarray, k: int = 16,
+                           num_threads: int = -1, chunk: int = 1 << 16) -> np.ndarray:
+    """Oracle of :func:`ipfn_fast.pipeline.coherence_revert`: its former numpy body (the
+    core's float32 kNN, then chunked numpy gathers; the moves and means in float32, the dot
+    products accumulated and the result computed in float64). ``(N, 3)`` in, float64 out;
+    N > k, else a copy of ``after``."""
+    from ipfn_fast import ops
+
+    after64 = np.asarray(after, dtype=np.float64)
+    before64 = np.asarray(before, dtype=np.float64)
+    if after64.ndim != 2 or after64.shape[1:] != (3,) or before64.shape != after64.shape:
+        raise ValueError(f"before {before64.shape} and after {after64.shape} must both be "
+                         f"(N, 3) arrays of the same N")
+    n = after64.shape[0]
+    k = int(k)
+    if n <= k:
+        return after64.copy()
+    pts = np.ascontiguousarray(after64, dtype=np.float32)
+    tree = ops.KDTree(pts, num_threads)
+    neighbours = np.empty((n, k), dtype=np.int32)
+    move = np.empty((n, 3), dtype=np.float32)
+    for s in range(0, n, chunk):
+        neighbours[s:s + chunk] = tree.query(pts[s:s + chunk], k + 1)[0][:, 1:]
+        move[s:s + chunk] = after64[s:s + chunk] - before64[s:s + chunk]
+    del tree, pts
+    den = np.einsum("ij,ij->i", move, move, dtype=np.float64)
+    num = np.empty(n)
+    for s in range(0, n, chunk):
+        mean = move[neighbours[s:s + chunk]].mean(axis=1)
+        num[s:s + chunk] = np.einsum("ij,ij->i", move[s:s + chunk], mean, dtype=np.float64)
+    out = np.empty_like(after64)
+    for s in range(0, n, chunk):
+        nb = neighbours[s:s + chunk]
+        total = den[s:s + chunk] + den[nb].sum(axis=1)
+        rho = (num[s:s + chunk] + num[nb].sum(axis=1)) / np.maximum(total, 1e-300)
+        share = np.clip(rho, 0.0, 1.0)[:, None]
+        out[s:s + chunk] = after64[s:s + chunk] - share * (after64[s:s + chunk]
+                                                           - before64[s:s + chunk])
+    return out
+
+
 def quadric_moments_naive(nb: np.ndarray, d2: np.ndarray, radius: float,
                           min_neighbours: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """``(Q,)`` residual variances and kurtoses of quadric fits to neighbourhoods

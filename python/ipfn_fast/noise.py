@@ -216,6 +216,26 @@ _SMALL_TRUSTED = 0.002
 #: the fits follow the noise).
 _SMALL_SIZE_FULL = 0.2
 _SMALL_SIZE_EASED = 0.3
+#: Where the balls read far more than the 12-point fits, those fits' reading calibrated
+#: for their size: the 2 % quantile over the true std against the true std over the 12th
+#: neighbour's distance, medians over the training meshes' Poisson-disk and scan-line
+#: samples at 10K points, 0.1-2.5 % noise (0.43, 0.41, 0.386, 0.368, 0.335, 0.277 at 0.18,
+#: 0.27, 0.33, 0.38, 0.43, 0.54): a quadric of 6 unknowns on 12 points follows more of the
+#: noise the larger it is against their spacing.
+_SIZED_RATIO = (0.0, 0.2, 0.3, 0.4, 0.5)
+_SIZED_CAL = (_SMALL_CAL, _SMALL_CAL, 0.40, 0.36, 0.30)
+#: ... read only up to this share: from about 0.4 on the reading hardly grows with the noise
+#: (0.13-0.165 of the spacing at 50K points and 0.75-2 % noise, where the share read is
+#: 0.33-0.36), so above it the cloud is thinned by half until the share reads below it
+#: (the noise stays, the spacing grows by sqrt 2) ...
+_SIZED_RELIABLE = 0.25
+#: ... while at least this many points are left (else there is no reading) ...
+_SIZED_MIN_POINTS = 2000
+#: ... and the reading is taken only where it is below the estimate by this factor: there
+#: the balls hold structure (CAD parts at 0.75-1.5 % noise read 1.4-3x), while two readings
+#: of a smooth surface differ by less (the balls within 0.9-1.1x the truth, the 12-point
+#: fits within +-8 %).
+_SIZED_BELOW = 1.25
 
 
 #: Residual kurtosis of the lowest quarter of the full-radius balls. Gaussian noise on the
@@ -248,8 +268,14 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     cleanest balls' reading (their 2 % quantile, calibrated); that reading is also taken
     when it is below 0.2 %, or below 0.2x the fits' size (the median distance to the 12th
     neighbour; eased out by 0.3x), where it is the more accurate one: the 12-point fits then
-    read the noise within 0.8-1.2x and hold fewer pockets, facets and edges than the balls. Cost: one kNN query of ``num_queries x 256`` plus small dense
-    algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes).
+    read the noise within 0.8-1.2x and hold fewer pockets, facets and edges than the balls.
+    Where the estimate is still 1.25x or more above the 12-point fits' reading calibrated
+    for their size (the noise over the 12th neighbour's distance; read on a random half,
+    quarter, ... of the cloud where that share reads above 0.25, beyond which the fits
+    follow the noise), that reading is returned: CAD parts whose balls hold pockets and
+    edges at 0.75-1.5 % noise. Cost: one kNN query of ``num_queries x 256`` plus small dense
+    algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes);
+    the thinned clouds add 0.02-0.05 s at 50K points and 0.2-0.5 s at 1M (a noisy sphere).
 
     Args:
         points: ``(N, 3)`` finite array, any units, N >= 7.
@@ -261,7 +287,8 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         structure_tests: the tests that tell structure from noise: the residuals'
             kurtosis (thin walls, version 0.5), the easing of the half-radius reading
             (version 0.5) and the 12-point fits (mixed clouds, the lowest levels, version
-            0.4; noise small against their size, version 0.5). False gives version 0.3's estimate: ``denoise``'s
+            0.4; noise small against their size, version 0.5; calibrated for their size,
+            version 0.18). False gives version 0.3's estimate: ``denoise``'s
             second-pass test reads its filtered output with it, as its thresholds were
             chosen with it (a filtered surface is smooth and its residuals are not noise's).
 
@@ -328,7 +355,53 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         trust = (_SMALL_SIZE_EASED - small / raw.spacing) / (_SMALL_SIZE_EASED - _SMALL_SIZE_FULL)
         trust = min(1.0, max(0.0, trust))
         estimate = trust * min(estimate, small) + (1.0 - trust) * estimate
+    # Larger noise against the fits' size: their reading calibrated for it, on a thinned
+    # cloud where needed, wherever the balls clearly read structure (a pocketed plate's
+    # scan lines at 10K points and 1 %: 2.09 % -> 1.49 %; docs/results/noise_sized_v018.txt).
+    if structure_tests and raw.spacing > 0:
+        sized = _sized_reading(unit, raw, int(num_queries), int(seed), num_threads)
+        if sized is not None and sized * _SIZED_BELOW < estimate:
+            estimate = sized
     return estimate
+
+
+def _size_share(reading: float) -> float:
+    """The noise std over the 12-point fits' size (the median distance to the 12th
+    neighbour) from their 2 % quantile's ``reading`` over that size: solves
+    ``r * c(r) = reading``, ``c`` the calibration ``_SIZED_CAL`` at ``_SIZED_RATIO``
+    (piecewise linear; ``r * c(r)`` rises up to the last ratio, which readings above its top
+    give)."""
+    ratios = np.linspace(0.0, _SIZED_RATIO[-1], 201)
+    return float(np.interp(reading, ratios * np.interp(ratios, _SIZED_RATIO, _SIZED_CAL),
+                           ratios))
+
+
+def _sized_reading(unit: np.ndarray, raw: _Readings, num_queries: int, seed: int,
+                   num_threads: int) -> float | None:
+    """The 12-point fits' noise reading calibrated for their size (unit-sphere units): on
+    ``unit`` itself (``raw``'s fits) where it reads below ``_SIZED_RELIABLE`` of their size,
+    else on random halves, quarters, ... of it (seeded by ``seed``) until it does; None
+    where fewer than ``_SIZED_MIN_POINTS`` points would be left first."""
+    from ipfn_fast import _core, ops
+
+    share, spacing = _size_share(raw.small_q02 / raw.spacing), raw.spacing
+    points = unit
+    rng = np.random.default_rng(seed)
+    while share > _SIZED_RELIABLE:
+        if points.shape[0] // 2 < _SIZED_MIN_POINTS:
+            return None
+        points = points[np.sort(rng.choice(points.shape[0], points.shape[0] // 2,
+                                           replace=False))]
+        queries = np.sort(rng.choice(points.shape[0], min(num_queries, points.shape[0]),
+                                     replace=False))
+        idx, d2 = ops.knn(points, points[queries], _SMALL_NEIGHBOURS, num_threads=num_threads)
+        small = _core.quadric_variances(points, idx, d2, np.float32(0.0), _SMALL_NEIGHBOURS,
+                                        num_threads)
+        spacing = float(np.median(np.sqrt(d2[:, _SMALL_NEIGHBOURS - 1])))
+        if spacing <= 0:
+            return None
+        share = _size_share(float(np.sqrt(np.quantile(small, 0.02))) / spacing)
+    return share * spacing
 
 
 def _calibrated(raw: float) -> float:

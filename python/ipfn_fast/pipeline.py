@@ -635,7 +635,7 @@ def project_on_normals(before: np.ndarray, after: np.ndarray, k: int = NORMAL_K,
 
 
 def coherence_revert(before: np.ndarray, after: np.ndarray, k: int = COHERENCE_K,
-                     num_threads: int = -1, chunk: int = 1 << 16) -> np.ndarray:
+                     num_threads: int = -1) -> np.ndarray:
     """``after`` with each point's move ``d_i`` from ``before`` shortened by the share of it
     that its neighbours make too: ``after_i - w_i d_i`` with ``w_i = clip(rho_i, 0, 1)``,
     ``rho_i = sum_S <d_j, m_j> / sum_S |d_j|^2`` over ``S`` = i and its ``k`` nearest
@@ -659,33 +659,17 @@ def coherence_revert(before: np.ndarray, after: np.ndarray, k: int = COHERENCE_K
                          f"(N, 3) arrays of the same N")
     n = after64.shape[0]
     k = int(k)
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
     if n <= k:
         return after64.copy()
-    # The statistics in float32 and one int32 kNN; the gathers run in chunks, so that their
-    # (chunk, k, 3) arrays stay bounded (cost and memory: benches/bench_coherence.py); the
-    # result in float64 from the inputs, so that a full take-back is exact.
-    pts = np.ascontiguousarray(after64, dtype=np.float32)
-    tree = ops.KDTree(pts, num_threads)
-    neighbours = np.empty((n, k), dtype=np.int32)
-    move = np.empty((n, 3), dtype=np.float32)
-    for s in range(0, n, chunk):
-        neighbours[s:s + chunk] = tree.query(pts[s:s + chunk], k + 1)[0][:, 1:]
-        move[s:s + chunk] = after64[s:s + chunk] - before64[s:s + chunk]
-    del tree, pts
-    den = np.einsum("ij,ij->i", move, move, dtype=np.float64)
-    num = np.empty(n)
-    for s in range(0, n, chunk):
-        mean = move[neighbours[s:s + chunk]].mean(axis=1)
-        num[s:s + chunk] = np.einsum("ij,ij->i", move[s:s + chunk], mean, dtype=np.float64)
-    out = np.empty_like(after64)
-    for s in range(0, n, chunk):
-        nb = neighbours[s:s + chunk]
-        total = den[s:s + chunk] + den[nb].sum(axis=1)
-        rho = (num[s:s + chunk] + num[nb].sum(axis=1)) / np.maximum(total, 1e-300)
-        share = np.clip(rho, 0.0, 1.0)[:, None]
-        out[s:s + chunk] = after64[s:s + chunk] - share * (after64[s:s + chunk]
-                                                           - before64[s:s + chunk])
-    return out
+    # In the Rust core, float64 throughout (the neighbours from its float32 kNN of
+    # ``after``): two passes over the points, no (N, k, 3) gathers (cost and memory:
+    # benches/bench_coherence.py); a full take-back is exact.
+    from ipfn_fast import _core
+
+    return _core.coherence_revert(np.ascontiguousarray(before64), np.ascontiguousarray(after64),
+                                  k, ops._threads(num_threads))
 
 
 def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,

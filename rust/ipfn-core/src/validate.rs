@@ -7,10 +7,24 @@ pub(crate) fn invalid<T>(msg: String) -> Result<T> {
 
 /// Check that `points` holds finite coordinates and is not empty.
 pub fn check_points(name: &str, points: &[[f32; 3]]) -> Result<()> {
+    check_rows(name, points, f32::is_finite)
+}
+
+/// Check that float64 `points` holds finite coordinates and is not empty.
+pub fn check_points64(name: &str, points: &[[f64; 3]]) -> Result<()> {
+    check_rows(name, points, f64::is_finite)
+}
+
+/// The shared body of the two checks above (`finite` is the element type's `is_finite`).
+fn check_rows<T: Copy + std::fmt::Debug>(
+    name: &str,
+    points: &[[T; 3]],
+    finite: impl Fn(T) -> bool,
+) -> Result<()> {
     if points.is_empty() {
         return invalid(format!("{name} must not be empty, got shape (0, 3)"));
     }
-    if let Some(i) = points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+    if let Some(i) = points.iter().position(|p| p.iter().any(|&c| !finite(c))) {
         return invalid(format!(
             "{name} must be finite, but row {i} is {:?}",
             points[i]

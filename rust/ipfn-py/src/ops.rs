@@ -1,7 +1,7 @@
 //! Bindings of the point-cloud kernels: KD-tree, kNN, FPS, patches, weights, stitching.
 use ipfn_core::kdtree::KdTree;
 use ipfn_core::stitch as stitching;
-use ipfn_core::{fps, knn, normals, weights};
+use ipfn_core::{coherence, fps, knn, normals, weights};
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
     PyReadonlyArray3, PyUntypedArrayMethods,
@@ -15,6 +15,7 @@ type Dist2<'py> = Bound<'py, PyArray2<f32>>;
 type Idx1<'py> = Bound<'py, PyArray1<i64>>;
 type Dist1<'py> = Bound<'py, PyArray1<f32>>;
 type F64s<'py> = Bound<'py, PyArray1<f64>>;
+type Points64<'py> = Bound<'py, PyArray2<f64>>;
 
 fn matrix<'py, T: numpy::Element>(
     py: Python<'py>,
@@ -153,6 +154,41 @@ fn project_on_normals<'py>(
         .map_err(to_py)?;
     let n = out.len();
     matrix(py, out.into_iter().flatten().collect(), n, 3)
+}
+
+/// coherence_revert(before (N, 3) float64, after (N, 3) float64, k, num_threads=-1)
+///     -> (N, 3) float64: each move shortened by the share of it that its k neighbours in
+/// `after` make too (`ipfn_fast.pipeline.coherence_revert`); `after` back where N <= k
+#[pyfunction]
+#[pyo3(signature = (before, after, k, num_threads=-1))]
+fn coherence_revert<'py>(
+    py: Python<'py>,
+    before: PyReadonlyArray2<'_, f64>,
+    after: PyReadonlyArray2<'_, f64>,
+    k: usize,
+    num_threads: i64,
+) -> PyResult<Points64<'py>> {
+    // One message for both shapes: a mismatch is a property of the pair.
+    if before.shape() != after.shape() || after.shape()[1] != 3 {
+        let (b, a) = (before.shape(), after.shape());
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "before ({}, {}) and after ({}, {}) must both be (N, 3) arrays of the same N",
+            b[0], b[1], a[0], a[1]
+        )));
+    }
+    if k < 1 {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "k must be >= 1, got {k}"
+        )));
+    }
+    let b = points3("before", &before)?;
+    let a = points3("after", &after)?;
+    let out = py
+        .detach(|| coherence::coherence_revert(b, a, k, num_threads))
+        .map_err(to_py)?;
+    let n = out.len();
+    // The same buffer as (3N,): no copy of the output.
+    matrix(py, out.into_flattened(), n, 3)
 }
 
 /// The `(Q, k)` neighbour arrays of the quadric fits as flat slices and `k`: one shape for
@@ -327,6 +363,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(patch_weights, m)?)?;
     m.add_function(wrap_pyfunction!(stitch, m)?)?;
     m.add_function(wrap_pyfunction!(project_on_normals, m)?)?;
+    m.add_function(wrap_pyfunction!(coherence_revert, m)?)?;
     m.add_function(wrap_pyfunction!(quadric_variances, m)?)?;
     m.add_function(wrap_pyfunction!(quadric_moments, m)?)?;
     m.add_function(wrap_pyfunction!(quadric_projections, m)?)?;
