@@ -275,7 +275,8 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     follow the noise), that reading is returned: CAD parts whose balls hold pockets and
     edges at 0.75-1.5 % noise. Cost: one kNN query of ``num_queries x 256`` plus small dense
     algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes);
-    the thinned clouds add 0.02-0.05 s at 50K points and 0.2-0.5 s at 1M (a noisy sphere).
+    the thinned clouds add up to 0.013 s at 50K points and 0.09 s at 1M (a noisy sphere,
+    ``benches/bench_noise.py``).
 
     Args:
         points: ``(N, 3)`` finite array, any units, N >= 7.
