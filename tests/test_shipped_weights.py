@@ -168,6 +168,56 @@ def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, mo
                                   ipfn_fast.denoise(noisy, model, guard=None))
 
 
+def test_auto_policy_blends_both_sides_of_the_low_noise_threshold_in_its_band(surface,
+                                                                            monkeypatch):
+    """Inside AUTO_BLEND_BAND the output is (1 - s) x the low-noise side (lownoise weights,
+    kurtosis share, quadric half) + s x the default side, s rising linearly across the band;
+    outside it, one side; an empty band at the threshold is the switch."""
+    from ipfn_fast import pipeline
+    from ipfn_fast.geometry import network_normalization
+
+    noisy = add_noise(surface[2], "gaussian", 0.008, seed=11)
+    radius = network_normalization(noisy).scale  # the scale the levels are fractions of
+    threshold = pipeline.AUTO_LOW_NOISE_BELOW
+    band = (0.8 * threshold, 1.2 * threshold)
+    monkeypatch.setattr(pipeline, "AUTO_BLEND_BAND", band)
+    assert pipeline.blend_share(0.7 * threshold) == 0.0
+    assert pipeline.blend_share(threshold) == pytest.approx(0.5)
+    assert pipeline.blend_share(1.1 * threshold) == pytest.approx(0.75)
+    assert pipeline.blend_share(1.3 * threshold) == 1.0
+    chosen = []
+    resolve = pipeline.resolve_model
+    monkeypatch.setattr(pipeline, "resolve_model",
+                        lambda m, **kw: (chosen.append(m), resolve(m, **kw))[1])
+    level = 1.1 * threshold
+    blended = ipfn_fast.denoise(noisy, noise=level * radius, niters=1)
+    assert chosen[1:] == ["lownoise"]  # (denoise resolves None first) both sides ran
+    share = pipeline.blend_share
+
+    def side(s):
+        monkeypatch.setattr(pipeline, "blend_share", lambda _relative: s)
+        try:
+            return ipfn_fast.denoise(noisy, noise=level * radius, niters=1)
+        finally:
+            monkeypatch.setattr(pipeline, "blend_share", share)
+
+    low, high = side(0.0), side(1.0)
+    np.testing.assert_allclose(blended, 0.25 * low + 0.75 * high, rtol=0, atol=1e-12 * radius)
+    assert np.abs(low - high).max() > 1e-3 * radius  # the two sides differ
+    # The low side at this level is the policy just below the threshold with this level's caps:
+    # with the threshold raised above the level, the same output.
+    with monkeypatch.context() as m:
+        for name in ("AUTO_LOW_NOISE_BELOW", "QUADRIC_BELOW", "STRUCTURE_KURTOSIS_BELOW"):
+            m.setattr(pipeline, name, 1.5 * threshold)
+        m.setattr(pipeline, "AUTO_BLEND_BAND", (1.5 * threshold,) * 2)
+        np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=level * radius, niters=1),
+                                      low)
+    # An empty band at the threshold switches: above it the default side alone.
+    monkeypatch.setattr(pipeline, "AUTO_BLEND_BAND", (threshold, threshold))
+    np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=level * radius, niters=1),
+                                  high)
+
+
 def test_a_candidate_default_is_judged_under_the_whole_policy(surface, tmp_path, monkeypatch):
     """pipeline.DEFAULT_MODEL (``ipfn-fast eval --default-weights``, ``eval_guard.py
     --policy-default``) puts other weights in the place of the shipped ``default`` with the
@@ -226,15 +276,18 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
                         lambda work, **kw: (passes.append(kw["noise"]), real(work, **kw))[1])
     noisy = add_noise(clean, "gaussian", 0.025, seed=7)
     out = ipfn_fast.denoise(noisy)
-    assert len(passes) == 2 and passes[0] is None
+    # (the first pass is given the input's estimate, which denoise reads once)
+    assert len(passes) == 2
+    assert passes[0] == pytest.approx(estimate_noise(noisy) * unit_sphere(noisy).scale, rel=1e-12)
     once = ipfn_fast.denoise(noisy, niters=1)
     residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES, structure_tests=False)
     assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
     assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
     # The second pass is denoise on the first pass's output, given that residual, without
-    # the quadric half, the kurtosis share and the coherence step (which only a first
-    # pass decides).
+    # the quadric half, the kurtosis share, the coherence step and the blend band (which
+    # only a first pass decides: a second pass takes the side its residual reads on).
     with monkeypatch.context() as m:
+        m.setattr(pipeline, "AUTO_BLEND_BAND", (pipeline.AUTO_LOW_NOISE_BELOW,) * 2)
         m.setattr(pipeline, "QUADRIC_BELOW", 0.0)
         m.setattr(pipeline, "STRUCTURE_KURTOSIS_BELOW", 0.0)
         m.setattr(pipeline, "COHERENCE_BELOW", 0.0)
@@ -253,7 +306,7 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     import ipfn_fast.noise as noise_module
 
     for reading_in, reading_out, expected in ((0.01, 0.002, 1), (0.01, 0.008, 2),
-                                              (0.01, 0.03, 1), (0.006, 0.008, 1)):
+                                              (0.01, 0.03, 1), (0.0055, 0.008, 1)):
         readings = iter([reading_in, reading_out])
         monkeypatch.setattr(noise_module, "estimate_noise", lambda *a, r=readings, **k: next(r))
         passes.clear()

@@ -70,6 +70,21 @@ AUTO_GUARD_BELOW = 0.015
 #: ``default`` (same architecture, trained with the noise-balanced loss): at 0.1-0.5 % noise
 #: they leave 2.5-4.4x less excess CD, at 1-2.5 % ``default`` is better (README).
 AUTO_LOW_NOISE_BELOW = 0.0075
+#: Between these two estimated noise levels (fraction of the network's radius) the policy
+#: runs on both sides of ``AUTO_LOW_NOISE_BELOW`` and returns the mean of the two outputs,
+#: the ``default`` side's share rising linearly from 0 at the low edge to 1 at the high
+#: edge (:func:`blend_share`); outside it, one side. An estimate near the threshold cannot
+#: tell which side the cloud belongs to (at 0.75 % noise the development meshes at 10K read
+#: 0.59-1.32 %), and where one side wins the other is rarely far behind, so the mean beats a
+#: switch. Chosen on the 36 training meshes at 10K points, 0.5-1.25 % noise, both samplings
+#: (``scripts/eval_blend_band.py``, ``docs/results/blend_band_v019.txt``): at 0.75 % the mean
+#: CD fell 4.0 / 4.7 % (the 6 evaluation meshes: 2.4 / 4.0 %; at 50K 5.1 / 4.1 %), at 0.5 %
+#: and 1 % 16 of 168 clouds read inside and move by -1.8 to +0.5 %. 0.5-1.1 % gained about
+#: 1 % more at 1 %, where 70 of 84 clouds read inside it: twice the network's cost at the
+#: paper protocol's main level. The same edges (``(AUTO_LOW_NOISE_BELOW,) * 2``) give the
+#: switch. The network runs twice in the band (1.75x the time at 50K points,
+#: ``benches/bench_blend.py``); a second pass takes the side its own residual reads on.
+AUTO_BLEND_BAND = (0.006, 0.009)
 #: Where the policy caps the moves, each point's cap also shrinks with the residual std of a
 #: quadric fitted to its 12 nearest points (:func:`structure_weights`): full up to this
 #: many noise stds, none from ``STRUCTURE_FREEZE`` on. Noise alone leaves about 1 std
@@ -569,6 +584,17 @@ def kurtosis_weights(unit: np.ndarray, num_threads: int = -1,
                    / (STRUCTURE_KURTOSIS_FULL - STRUCTURE_KURTOSIS_FREEZE), 0.0, 1.0)
 
 
+def blend_share(relative_noise: float) -> float:
+    """The share of the ``default`` side in ``guard="auto"``'s output for a cloud whose noise
+    std reads ``relative_noise`` (fraction of the network's radius): 0 below
+    ``AUTO_BLEND_BAND`` and 1 above it (below and above ``AUTO_LOW_NOISE_BELOW`` where the
+    band is empty), linear in between."""
+    low, high = AUTO_BLEND_BAND
+    if low < relative_noise < high:
+        return (relative_noise - low) / (high - low)
+    return 0.0 if relative_noise < AUTO_LOW_NOISE_BELOW else 1.0
+
+
 def quadric_half_below(patch_radius: float) -> float:
     """The noise std (fraction of the network's radius) below which the policy's first pass
     averages in the local quadrics, for a cloud whose median 1000-point patch has radius
@@ -694,10 +720,16 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
                    seed_k: float, stitching: bool, weight_support: float,
                    device: torch.device, batch_size: int | None, num_threads: int,
                    progress: bool, precision: str, fast: bool,
-                   quadric_half: bool = True) -> tuple[np.ndarray, float, bool]:
+                   quadric_half: bool = True, side: str | None = None,
+                   first_norm: Normalization | None = None) -> tuple[np.ndarray, float, bool]:
     """``niters`` passes of :func:`denoise` over the finite, non-outlier rows ``work``
     (``(M, 3)`` float64, input units) with one decision of the policy: the noise estimate,
     the weights, the projection and the cap are chosen once, before the first pass.
+    ``side`` ("low" or "high", policy only) takes the decisions tied to
+    ``AUTO_LOW_NOISE_BELOW`` (the weights, the kurtosis share, the quadric half) as just
+    below or at that threshold whatever the level reads (:func:`blend_share`'s two sides);
+    the caps still use the level. ``first_norm``: the first pass's normalisation, where the
+    caller has it already (else ``normalization`` or the cloud's own).
     Returns the filtered rows, the noise level the decision used (fraction of the
     network's scale; 0 where no level was needed) and whether the policy's last step
     (:func:`coherence_revert`, below :func:`coherence_below`) applies to this cloud."""
@@ -709,10 +741,18 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         sigma = (float(noise) if noise is not None
                  else estimate_noise(work) * unit_sphere(work).scale)
     # ... as a fraction of the radius of the sphere the network sees its patches in.
-    first_norm = normalization or network_normalization(work, num_threads=num_threads)
+    first_norm = first_norm or normalization or network_normalization(work,
+                                                                      num_threads=num_threads)
     relative = sigma / first_norm.scale if sigma else 0.0
+    # The level the low-noise threshold's decisions are taken at (the cloud's own, or one
+    # side of the threshold).
+    decide = relative
+    if policy and side == "low":
+        decide = min(relative, float(np.nextafter(AUTO_LOW_NOISE_BELOW, 0.0)))
+    elif policy and side == "high":
+        decide = max(relative, AUTO_LOW_NOISE_BELOW)
     chosen = DEFAULT_MODEL if model is None else model
-    if policy and relative < AUTO_LOW_NOISE_BELOW:
+    if policy and decide < AUTO_LOW_NOISE_BELOW:
         chosen = LOW_NOISE_MODEL
         network = resolve_model(chosen, fast=fast)
     network = network.to(device)
@@ -739,7 +779,7 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     # network's and the quadrics' capped moves (QUADRIC_SHARE).
     structure = (policy and project and stitching and relative > 0
                  and work.shape[0] >= NORMAL_K_STRUCTURE)
-    quadrics = structure and quadric_half and relative < QUADRIC_BELOW
+    quadrics = structure and quadric_half and decide < QUADRIC_BELOW
     revert = policy and project and stitching and 0 < relative < COHERENCE_BELOW
     if quadrics or revert:  # ... and only as far as the cloud's density allows
         if first_norm.patch_radius:  # measured once for the whole cloud (or a tiled run's)
@@ -747,7 +787,7 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         else:
             patch_radius = median_patch_radius(first_norm.apply(work), DENSITY_PATCH,
                                                num_threads=num_threads)
-        quadrics = quadrics and relative < quadric_half_below(patch_radius)
+        quadrics = quadrics and decide < quadric_half_below(patch_radius)
         revert = revert and relative < coherence_below(patch_radius)
     for it in range(int(niters)):
         if normalization is None and it > 0:
@@ -759,7 +799,7 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         if structure:
             # Where the kurtosis share applies, one kNN serves both fits (the quadrics take
             # its nearest 12 of 24).
-            shape_test = (quadric_half and relative < STRUCTURE_KURTOSIS_BELOW
+            shape_test = (quadric_half and decide < STRUCTURE_KURTOSIS_BELOW
                           and unit.shape[0] >= STRUCTURE_KURTOSIS_K)
             neighbours = (ops.knn(unit, unit, STRUCTURE_KURTOSIS_K, num_threads=num_threads)
                           if shape_test else None)
@@ -884,7 +924,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             (``model`` None) the cloud's noise std is estimated once
             (:func:`ipfn_fast.noise.estimate_noise`, or ``noise``); below
             ``AUTO_LOW_NOISE_BELOW`` (0.75 % of the unit-sphere radius) the shipped
-            ``lownoise`` weights filter it, and below ``AUTO_GUARD_BELOW`` (1.5 %) every move
+            ``lownoise`` weights filter it (and between the edges of ``AUTO_BLEND_BAND``
+            the policy runs on both sides of that threshold and blends the two outputs,
+            :func:`blend_share`), and below ``AUTO_GUARD_BELOW`` (1.5 %) every move
             is projected onto the output's local normal (:func:`project_on_normals`) and
             capped at :func:`auto_cap` times the std (0.5 at 0.1 % noise and below, 2 at
             0.8 % and above), times each point's :func:`structure_weights` (no move where
@@ -990,25 +1032,47 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         stitching=stitching, weight_support=float(weight_support), device=device,
         batch_size=batch_size, num_threads=num_threads, progress=progress,
         precision=precision, fast=fast)
-    start = work
-    if niters != "auto":
-        work, _, revert = run(work, noise=noise, niters=int(niters))
-    else:
-        # The whole policy again on its own output while the output still reads noisy: the
-        # second pass re-estimates the (residual) noise, so it picks its own weights and
-        # cap, and a clean output is left alone (README "External iterations").
-        work, level, revert = run(work, noise=noise, niters=1)
-        for _ in range(AUTO_MAX_PASSES - 1):
-            repeat = (_repeat_test(work, level, normalization, num_threads)
-                      if policy and stitching else None)
-            if repeat is None:
-                break
-            residual, norm = repeat
-            # The pass sees the output at the scale just measured (computed once).
-            work, level, _ = run(work, noise=residual, niters=1, normalization=norm,
-                                 quadric_half=False)
-    if revert:  # decided by the first pass, applied to the moves of all of them
-        work = coherence_revert(start, work, num_threads=num_threads)
+    first_norm, share = None, 1.0
+    if policy:  # the noise level first: it decides whether both sides of the threshold run
+        first_norm = normalization or network_normalization(work, num_threads=num_threads)
+        if noise is None:
+            from ipfn_fast.noise import estimate_noise
+
+            noise = estimate_noise(work) * unit_sphere(work).scale
+        share = blend_share(noise / first_norm.scale)
+
+    def passes(side: str | None) -> np.ndarray:
+        out = work
+        if niters != "auto":
+            out, _, revert = run(out, noise=noise, niters=int(niters), side=side,
+                                 first_norm=first_norm)
+        else:
+            # The whole policy again on its own output while the output still reads noisy:
+            # the second pass re-estimates the (residual) noise, so it picks its own weights
+            # and cap, and a clean output is left alone (README "External iterations").
+            out, level, revert = run(out, noise=noise, niters=1, side=side,
+                                     first_norm=first_norm)
+            for _ in range(AUTO_MAX_PASSES - 1):
+                repeat = (_repeat_test(out, level, normalization, num_threads)
+                          if policy and stitching else None)
+                if repeat is None:
+                    break
+                residual, norm = repeat
+                # The pass sees the output at the scale just measured (computed once).
+                out, level, _ = run(out, noise=residual, niters=1, normalization=norm,
+                                    quadric_half=False)
+        if revert:  # decided by the first pass, applied to the moves of all of them
+            out = coherence_revert(work, out, num_threads=num_threads)
+        return out
+
+    if not policy:
+        work = passes(None)
+    elif share <= 0.0:  # (outside the band the side is the one the level reads on)
+        work = passes("low")
+    elif share >= 1.0:
+        work = passes("high")
+    else:  # in AUTO_BLEND_BAND: both sides, row by row (the same input rows)
+        work = (1.0 - share) * passes("low") + share * passes("high")
 
     result = pts64.copy()
     result[keep] = work

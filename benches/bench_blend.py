@@ -1,0 +1,70 @@
+"""What the blend band costs: ``denoise`` with its defaults on a cloud whose noise reads inside
+``pipeline.AUTO_BLEND_BAND`` (both sides of the low-noise threshold run) against the same call
+with an empty band at the threshold (the switch of v0.18: one side), alternating round by
+round; medians.
+
+    python benches/bench_blend.py                  # 50K points, 3 rounds (~1 min)
+    python benches/bench_blend.py --points 10000 --rounds 5
+
+A Poisson-disk sample of a procedural torus (no data files needed) with Gaussian noise of
+``--noise`` (default 0.75 %, the threshold: it reads inside the band) and, for contrast, 1.5 %
+(outside it: the two calls must then cost the same). Columns: the noise estimate (% of the
+radius), seconds of each call, their ratio, and whether the outputs are identical.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import ipfn_fast
+import numpy as np
+import trimesh
+from ipfn_fast import pipeline
+from ipfn_fast.geometry import network_normalization, unit_sphere
+from ipfn_fast.noise import add_noise, estimate_noise
+from ipfn_fast.sampling import poisson_disk_sample
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=50000)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--noise", type=float, default=0.0075, help="std, fraction of the radius")
+    args = parser.parse_args()
+    if args.points < 2000 or args.rounds < 1 or not 0 < args.noise < 0.1:
+        parser.error("--points must be >= 2000, --rounds >= 1, --noise in (0, 0.1)")
+    mesh = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
+    clean = poisson_disk_sample(np.asarray(mesh.vertices), np.asarray(mesh.faces), args.points,
+                                seed=3)
+    band, switch = pipeline.AUTO_BLEND_BAND, (pipeline.AUTO_LOW_NOISE_BELOW,) * 2
+    ipfn_fast.denoise(clean[:3000] + 0.01, niters=1)  # warm-up: both weights, pools, kernels
+    print(f"{args.points} points, medians of {args.rounds} rounds; band "
+          f"{band[0] * 100:g}-{band[1] * 100:g} %\n")
+    print("| noise | reads % | in band | band (s) | switch (s) | band / switch | same output |")
+    print("|---|---|---|---|---|---|---|")
+    for level in (args.noise, 0.015):
+        noisy = add_noise(clean, "gaussian", level, seed=1)
+        relative = (estimate_noise(noisy) * unit_sphere(noisy).scale
+                    / network_normalization(noisy).scale)
+        times: dict[tuple, list[float]] = {band: [], switch: []}
+        outputs = {}
+        for _ in range(args.rounds):
+            for edges in (band, switch):
+                pipeline.AUTO_BLEND_BAND = edges
+                try:
+                    start = time.perf_counter()
+                    outputs[edges] = ipfn_fast.denoise(noisy)
+                    times[edges].append(time.perf_counter() - start)
+                finally:
+                    pipeline.AUTO_BLEND_BAND = band
+        t_band, t_switch = (statistics.median(times[e]) for e in (band, switch))
+        same = bool(np.array_equal(outputs[band], outputs[switch]))
+        print(f"| {level * 100:g} % | {relative * 100:.3f} | {band[0] < relative < band[1]} "
+              f"| {t_band:.2f} | {t_switch:.2f} | {t_band / t_switch:.2f}x | {same} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
