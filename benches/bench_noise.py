@@ -1,14 +1,16 @@
-"""The noise estimate (``ipfn_fast.noise.estimate_noise``): its time with v0.18's sized
-reading (the 12-point fits read again on thinned clouds where the noise is large against
-them) and with that reading on the full cloud only, side by side in one run.
+"""The noise estimate (``ipfn_fast.noise.estimate_noise``): its time and reading with and
+without one of its thinning rules, side by side in one run.
 
-Usage: python benches/bench_noise.py [--sizes 50000,1000000] [--noise 0.002,0.01,0.02] [--repeats 3]
+Usage: python benches/bench_noise.py [--rule dense|sized] [--sizes 50000,1000000]
+                                     [--noise 0.002,0.01,0.02] [--repeats 3]
 
 Cloud: N points on a unit sphere with Gaussian noise of the given stds (fractions of the
-radius), float64. "no thinning" sets ``noise._SIZED_RELIABLE`` to infinity, so the sized
-reading is taken from the full cloud's fits and never thinned; the estimates of both are
-printed, which differ only where thinning changed the reading. Medians of ``--repeats``
-runs after one warm-up; both variants alternate in the same process.
+radius), float64. ``--rule dense`` (default): "without" sets ``noise._DENSE_RATIO`` to
+infinity, so a dense cloud is never read again on a thinned subset (v0.18's estimate);
+``--rule sized``: ``noise._SIZED_RELIABLE`` to infinity, so v0.18's sized reading is taken
+from the full cloud's fits and never thinned. Both estimates are printed (over the true std),
+which differ only where the rule changed the reading. Medians of ``--repeats`` runs after
+one warm-up; both variants alternate in the same process.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ def main() -> int:
     parser.add_argument("--sizes", default="50000,1000000")
     parser.add_argument("--noise", default="0.002,0.01,0.02")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rule", default="dense", choices=["dense", "sized"],
+                        help="the thinning rule that the compared variant turns off")
     args = parser.parse_args()
     try:
         sizes = [int(float(s)) for s in args.sizes.split(",")]
@@ -35,17 +39,21 @@ def main() -> int:
         parser.error("--repeats must be >= 1, every size >= 100 and every noise >= 0")
 
     from ipfn_fast import noise
+    from ipfn_fast.geometry import unit_sphere
+
+    name = {"dense": "_DENSE_RATIO", "sized": "_SIZED_RELIABLE"}[args.rule]
 
     def without_thinning(points):
-        saved = noise._SIZED_RELIABLE
-        noise._SIZED_RELIABLE = float("inf")
+        saved = getattr(noise, name)
+        setattr(noise, name, float("inf"))
         try:
             return noise.estimate_noise(points)
         finally:
-            noise._SIZED_RELIABLE = saved
+            setattr(noise, name, saved)
 
-    print("| points | noise | v0.18 s | no thinning s | thinning's cost s | estimate v0.18 / "
-          "no thinning (%) |")
+    print(f"rule: {args.rule} (without it: noise.{name} = inf)\n")
+    print("| points | noise | with s | without s | the rule's cost s | estimate / truth: with, "
+          "without |")
     print("|---|---|---|---|---|---|")
     rng = np.random.default_rng(0)
     for n in sizes:
@@ -55,9 +63,10 @@ def main() -> int:
             noisy = sphere + rng.normal(0, level, sphere.shape)
             full = median_time(lambda p=noisy: noise.estimate_noise(p), args.repeats, warmup=1)
             plain = median_time(lambda p=noisy: without_thinning(p), args.repeats, warmup=1)
+            truth = level / unit_sphere(noisy).scale  # the estimates' unit
             print(f"| {n:,} | {level * 100:g} % | {full:.3f} | {plain:.3f} | {full - plain:+.3f} | "
-                  f"{noise.estimate_noise(noisy) * 100:.3f} / {without_thinning(noisy) * 100:.3f} |",
-                  flush=True)
+                  f"{noise.estimate_noise(noisy) / truth:.3f}, "
+                  f"{without_thinning(noisy) / truth:.3f} |", flush=True)
     return 0
 
 

@@ -4,6 +4,8 @@ reading against the same call told the new one, on the clouds whose reading chan
     python scripts/compare_noise_estimates.py 10000 > est10k.log
     python scripts/ab_noise_reading.py est10k.log 10000 > docs/results/noise_sized_v018_ab_10k.log
 
+(Up to v0.18 its lines named the two readings v0.17 and v0.18; since v0.19 old and new.)
+
 Reads a ``scripts/compare_noise_estimates.py`` log (its lines marked CHANGED: shape,
 sampling, noise level, old and new estimate in % of the unit-sphere radius), rebuilds those
 clouds (``ipfn_fast.evaluate.evaluation_clouds``, the same seeds) at the given resolution and
@@ -65,7 +67,7 @@ def main() -> int:
                    for x in (c.noisy, ipfn_fast.denoise(c.noisy, noise=old * radius),
                              ipfn_fast.denoise(c.noisy, noise=new * radius))]
             print(f"{shape} {c.sampling} {c.scale * 100:g}% read {old * 100:.3f} -> "
-                  f"{new * 100:.3f}: CD noisy {cds[0]:.3f} v0.17 {cds[1]:.3f} v0.18 {cds[2]:.3f} "
+                  f"{new * 100:.3f}: CD noisy {cds[0]:.3f} old {cds[1]:.3f} new {cds[2]:.3f} "
                   f"ratio {cds[2] / cds[1]:.4f}", flush=True)
     return 0
 

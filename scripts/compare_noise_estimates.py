@@ -1,14 +1,15 @@
-"""The noise estimate of v0.18 against v0.17's on every mesh of ../shared/data/meshes.
+"""The noise estimate of v0.19 against v0.18's on every mesh of ../shared/data/meshes.
 
-    python scripts/compare_noise_estimates.py 10000 > docs/results/noise_estimate_v018_10k.log
-    python scripts/compare_noise_estimates.py 50000 0,0.0025,0.005,0.01,0.02,0.025
+    python scripts/compare_noise_estimates.py 50000 0,0.0025,0.005,0.01,0.02,0.025 \
+        > docs/results/noise_estimate_v019_50k.log
+    python scripts/compare_noise_estimates.py 10000
 
 The protocol's clouds (ipfn_fast.evaluate.evaluation_clouds: Poisson-disk and scan-line
 samples, Gaussian noise of the given levels, default 0-2.5 %) of all 42 meshes; each line is
-one cloud's estimate in % of the unit-sphere radius, v0.17's (v0.18 without the 12-point
-fits' reading calibrated for their size, noise._sized_reading) and v0.18's, marked CHANGED
-where they differ by more than 2 %, with the truth. (v0.5's comparison with v0.4,
-docs/results/noise_estimate_v05_10k.log, is this script at commit 9ee52fe.)
+one cloud's estimate in % of the unit-sphere radius, v0.18's (v0.19 without the dense-cloud
+rule, noise._DENSE_RATIO) and v0.19's, marked CHANGED where they differ by more than 2 %,
+with the truth. (v0.18's comparison with v0.17, docs/results/noise_estimate_v018_10k.log, is
+this script at commit ec12c50; v0.5's with v0.4 at 9ee52fe.)
 """
 
 import sys
@@ -21,14 +22,14 @@ from ipfn_fast.geometry import unit_sphere
 MESHES = Path(__file__).resolve().parents[2] / "shared/data/meshes"
 
 
-def v017_estimate(points) -> float:
-    """estimate_noise without v0.18's sized reading (module state restored after)."""
-    saved = noise._SIZED_BELOW
-    noise._SIZED_BELOW = float("inf")  # never below the estimate by that much
+def previous_estimate(points) -> float:
+    """estimate_noise without v0.19's dense-cloud rule (module state restored after)."""
+    saved = noise._DENSE_RATIO
+    noise._DENSE_RATIO = float("inf")  # never above that share of the balls' reach
     try:
         return noise.estimate_noise(points)
     finally:
-        noise._SIZED_BELOW = saved
+        noise._DENSE_RATIO = saved
 
 
 def main() -> None:
@@ -40,7 +41,7 @@ def main() -> None:
     for c in evaluation_clouds(meshes, [resolution], [("gaussian", s) for s in levels],
                                ["poisson", "scanline"]):
         new = noise.estimate_noise(c.noisy)
-        old = v017_estimate(c.noisy)
+        old = previous_estimate(c.noisy)
         flag = "CHANGED" if abs(new - old) > 0.02 * max(old, 1e-9) else ""
         truth = c.scale * c.radius / unit_sphere(c.noisy).scale
         print(f"{c.shape:18s} {c.sampling:8s} {c.scale * 100:.2f}% old {old * 100:.3f} "

@@ -331,6 +331,39 @@ def test_sized_reading_thins_a_dense_cloud_and_leaves_smooth_surfaces_alone(monk
         assert noise._sized_reading(few, raw_few, 1000, 0, -1) is None
 
 
+def test_dense_clouds_read_strong_noise_on_a_thinned_subset(monkeypatch):
+    """A unit sphere of 500K points at 2 % noise: its 256 nearest points reach about 0.045 of
+    the radius, less than the balls' 0.1, and the shrunk balls read the noise low (0.72x
+    without the rule); re-read on a random subset whose balls reach 0.1 again, it reads like
+    a 50K-point sphere (0.92x there). 100K points and fewer are never re-read, and neither is
+    weak noise against the reach (0.25 % here)."""
+    from ipfn_fast import noise
+
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(500_000, 3))
+    sphere = d / np.linalg.norm(d, axis=1, keepdims=True)
+    noisy = add_noise(sphere, "gaussian", 0.02, seed=2)
+    raw = noise._raw_noise_estimate(noisy.astype(np.float32), (0.1, 0.05), 0.25, 1000, 0, -1)
+    assert raw.reach < 0.06
+    estimate = estimate_noise(noisy)
+    with monkeypatch.context() as m:
+        m.setattr(noise, "_DENSE_RATIO", float("inf"))
+        before = estimate_noise(noisy)
+        assert before < 0.8 * 0.02
+        light = add_noise(sphere, "gaussian", 0.0025, seed=2)
+        light_before = estimate_noise(light)
+        small = noisy[:noise._DENSE_MIN_POINTS]
+        small_before = estimate_noise(small)
+    assert 0.85 * 0.02 < estimate < 1.05 * 0.02
+    assert estimate_noise(light) == light_before
+    assert estimate_noise(small) == small_before
+    # The residual test's reading (version 0.3's, structure_tests=False) is never re-read.
+    with monkeypatch.context() as m:
+        m.setattr(noise, "_DENSE_RATIO", float("inf"))
+        plain = estimate_noise(noisy, structure_tests=False)
+    assert estimate_noise(noisy, structure_tests=False) == plain
+
+
 def test_size_share_inverts_the_calibration():
     """``_size_share`` solves r * c(r) = reading on the calibration table, and readings
     beyond its top give its last ratio."""

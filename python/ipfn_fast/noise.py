@@ -116,6 +116,9 @@ class _Readings(NamedTuple):
     #: The median distance from a query to its 12th nearest point (itself the first): the
     #: size of the 12-point fits.
     spacing: float
+    #: The median distance from a query to its farthest neighbour (the ``_MAX_NEIGHBOURS``-th,
+    #: or the cloud's last): how far the balls reach at most.
+    reach: float
 
 
 def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
@@ -149,7 +152,7 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
     q02, q05, q50 = np.sqrt(np.quantile(small, (0.02, 0.05, 0.5)))
     spacing = float(np.median(np.sqrt(d2[:, min(_SMALL_NEIGHBOURS, k) - 1])))
     return _Readings(readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0, kurtosis,
-                     spacing)
+                     spacing, float(np.median(np.sqrt(d2[:, k - 1]))))
 
 
 def _sheet_factor(kurtosis: float) -> float:
@@ -236,6 +239,25 @@ _SIZED_MIN_POINTS = 2000
 #: of a smooth surface differ by less (the balls within 0.9-1.1x the truth, the 12-point
 #: fits within +-8 %).
 _SIZED_BELOW = 1.25
+#: Dense clouds: the balls hold at most ``_MAX_NEIGHBOURS`` points, so where a ball of the
+#: estimate's radius would hold more they shrink, and noise large against their reach reads
+#: low (the calibration is that of the full radius): a sphere at 2 % noise read 0.92x its
+#: noise at 50K points (reach 0.14, not shrunk), 0.85x at 200K (0.071), 0.61x at 1M (0.032)
+#: and 0.51x at 2M; a 1M-point sample of m60 at 1 % read 0.20x (its 12-point fits follow
+#: the noise and a reading below 0.2 % is taken from them). Where the estimate or the balls'
+#: reading is above this share of the balls' median reach and that reach is below the
+#: radius, the whole estimate is read again on a random subset thinned by (reach /
+#: radius)^2 (the noise stays; the balls reach the radius again): the sphere 0.90x and 0.88x,
+#: m60 0.96x. Below 0.15 the sphere read within 1 % of its 50K reading (1M points at 0.5 %:
+#: 0.145, 0.93x).
+_DENSE_RATIO = 0.15
+#: ... but never below this many points: at 50K points the development meshes read 2 %
+#: noise at a median 1.03x with their shrunk balls, and a subset whose balls reach the radius
+#: read CAD parts' pockets and holes as noise (plates 1.2-1.36x -> 1.6-1.9x; the median
+#: 1.07x; docs/results/noise_dense_v019.txt), so the rule only makes clouds denser than
+#: any of the development split's read as a cloud of this size would (their every reading
+#: unchanged) instead of ever lower.
+_DENSE_MIN_POINTS = 100_000
 
 
 #: Residual kurtosis of the lowest quarter of the full-radius balls. Gaussian noise on the
@@ -273,7 +295,12 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     for their size (the noise over the 12th neighbour's distance; read on a random half,
     quarter, ... of the cloud where that share reads above 0.25, beyond which the fits
     follow the noise), that reading is returned: CAD parts whose balls hold pockets and
-    edges at 0.75-1.5 % noise. Cost: one kNN query of ``num_queries x 256`` plus small dense
+    edges at 0.75-1.5 % noise. Last, on a cloud so dense that the 256 nearest points reach
+    less than ``radius``, where the estimate or the balls' reading is above 0.15x that reach
+    (noise large against the shrunk balls, which then read low: a 1M-point sphere at 2 %
+    read 0.61x, and the 12-point fits lower still: m60 at 1 % 0.20x), it is read again on a
+    random subset thinned by (reach / radius)^2, of no fewer than 100K points (clouds up to
+    that size read as before). Cost: one kNN query of ``num_queries x 256`` plus small dense
     algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes);
     the thinned clouds add up to 0.013 s at 50K points and 0.09 s at 1M (a noisy sphere,
     ``benches/bench_noise.py``).
@@ -289,7 +316,8 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
             kurtosis (thin walls, version 0.5), the easing of the half-radius reading
             (version 0.5) and the 12-point fits (mixed clouds, the lowest levels, version
             0.4; noise small against their size, version 0.5; calibrated for their size,
-            version 0.18). False gives version 0.3's estimate: ``denoise``'s
+            version 0.18) and the dense clouds' re-reading (version 0.19). False gives
+            version 0.3's estimate: ``denoise``'s
             second-pass test reads its filtered output with it, as its thresholds were
             chosen with it (a filtered surface is smooth and its residuals are not noise's).
 
@@ -316,8 +344,17 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     if scale == 0:
         raise ValueError("points are all identical; there is no surface to measure")
     unit = unit_sphere(arr).apply(arr).astype(np.float32)
-    raw = _raw_noise_estimate(unit, (float(radius), 0.5 * float(radius)), float(quantile),
-                              int(num_queries), int(seed), num_threads)
+    return _estimate_unit(unit, float(radius), float(quantile), int(num_queries), int(seed),
+                          num_threads, structure_tests, thin_dense=True)
+
+
+def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries: int,
+                   seed: int, num_threads: int, structure_tests: bool, thin_dense: bool) -> float:
+    """:func:`estimate_noise` on ``unit`` ``(N, 3)`` float32 points in their unit sphere (the
+    result in its units); ``thin_dense``: the dense-cloud rule (``_DENSE_RATIO``) may read
+    it again, once, on a thinned subset."""
+    raw = _raw_noise_estimate(unit, (radius, 0.5 * radius), quantile, num_queries, seed,
+                              num_threads)
     (raw_full, raw_half), kurtosis = raw.balls, raw.kurtosis
     # Thin walls whose two faces share every ball read as noise; the residuals' shape tells
     # them apart (two sheets: kurtosis near 1; noise: near 3) and leaves the noise's share.
@@ -363,6 +400,18 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
         sized = _sized_reading(unit, raw, int(num_queries), int(seed), num_threads)
         if sized is not None and sized * _SIZED_BELOW < estimate:
             estimate = sized
+    # Noise large against balls that a dense cloud shrank: read a subset whose balls reach
+    # the radius again (a 1M-point sphere at 2 %: 0.61x -> ~0.9x; docs/results/noise_dense_v019.txt).
+    n = unit.shape[0]
+    # (The balls' own reading decides too: on a dense cloud the 12-point fits follow the
+    # noise and read it low, and a reading below 0.2 % is taken from them.)
+    if (structure_tests and thin_dense and raw.reach < radius
+            and max(estimate, full) > _DENSE_RATIO * raw.reach):
+        keep = max(int(n * (raw.reach / radius) ** 2), _DENSE_MIN_POINTS)
+        if keep < n:
+            rows = np.sort(np.random.default_rng(seed).choice(n, keep, replace=False))
+            return _estimate_unit(unit[rows], radius, quantile, num_queries, seed,
+                                  num_threads, structure_tests, thin_dense=False)
     return estimate
 
 
