@@ -303,7 +303,8 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     that size read as before). Cost: one kNN query of ``num_queries x 256`` plus small dense
     algebra (about 0.1 s; 1000 queries read within 2 % of 4000 on the development meshes);
     the thinned clouds add up to 0.013 s at 50K points and 0.09 s at 1M (a noisy sphere,
-    ``benches/bench_noise.py``).
+    ``benches/bench_noise.py --rule sized``), the dense clouds' re-reading within 0.03 s at
+    1M (``benches/bench_noise.py``).
 
     Args:
         points: ``(N, 3)`` finite array, any units, N >= 7.
