@@ -119,10 +119,9 @@ def main() -> int:
         switch = low if relative < threshold else high
         outputs = [c.noisy, low if low is not None else switch,
                    high if high is not None else switch, switch]
-        for band in bands:
+        for band in bands:  # (outside every band s is the switch's side: 0 or 1)
             s = share_in(band, relative)
-            outputs.append(switch if s in (0.0, 1.0) and not both
-                           else (1.0 - s) * outputs[1] + s * outputs[2])
+            outputs.append((1.0 - s) * outputs[1] + s * outputs[2])
         cds = [chamfer_distance(x, c.clean) * 1e5 for x in outputs]
         split = "eval" if c.shape in SHAPES else "train"
         rows.setdefault((split, c.scale, c.sampling), []).append(cds)

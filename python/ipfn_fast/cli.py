@@ -517,7 +517,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--default-weights", default=None, metavar="FILE",
                    help="score the default policy with FILE in place of the bundled default "
                         "weights (the bundled lownoise weights keep the clouds that read "
-                        "below 0.75 %% noise): how a candidate for the shipped weights is judged")
+                        "below 0.75 %% noise, blended between 0.6 and 0.9 %%): how a candidate for the "
+                        "shipped weights is judged")
     e.add_argument("--shapes", default=None, help="comma-separated mesh names (file stems)")
     e.add_argument("--out", default=None, help="directory for JSON and CSV results")
     e.add_argument("--figures", default=None, help="directory for heat-map PNGs")

@@ -132,7 +132,7 @@ def ipfn_method(weights: str | None = None, default_weights: str | None = None,
     chosen for the shipped weights) when given; with ``default_weights``, the default
     policy with those weights in place of the shipped ``default``
     (``pipeline.DEFAULT_MODEL``; the shipped ``lownoise`` keeps the clouds that read below
-    0.75 %), which is how a candidate for the shipped weights is judged."""
+    0.75 %, blended with it between 0.6 and 0.9 %), which is how a candidate for the shipped weights is judged."""
     import ipfn_fast
     from ipfn_fast import pipeline
 

@@ -733,13 +733,9 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     Returns the filtered rows, the noise level the decision used (fraction of the
     network's scale; 0 where no level was needed) and whether the policy's last step
     (:func:`coherence_revert`, below :func:`coherence_below`) applies to this cloud."""
-    # The do-no-harm policy needs the noise level before the weights are chosen.
-    sigma = 0.0  # the noise std in the units of the points
-    if policy or (guard is not None and guard != "auto"):
-        from ipfn_fast.noise import estimate_noise
-
-        sigma = (float(noise) if noise is not None
-                 else estimate_noise(work) * unit_sphere(work).scale)
+    # The noise std in the units of the points: read once by denoise (or given) wherever
+    # the policy or a guard needs it, before the weights are chosen.
+    sigma = float(noise) if noise is not None else 0.0
     # ... as a fraction of the radius of the sphere the network sees its patches in.
     first_norm = first_norm or normalization or network_normalization(work,
                                                                       num_threads=num_threads)
@@ -1032,13 +1028,15 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         stitching=stitching, weight_support=float(weight_support), device=device,
         batch_size=batch_size, num_threads=num_threads, progress=progress,
         precision=precision, fast=fast)
-    first_norm, share = None, 1.0
-    if policy:  # the noise level first: it decides whether both sides of the threshold run
-        first_norm = normalization or network_normalization(work, num_threads=num_threads)
-        if noise is None:
-            from ipfn_fast.noise import estimate_noise
+    # The noise level first, once, for the policy (it also decides whether both sides of
+    # the low-noise threshold run) and for a cap of guard=c.
+    if noise is None and (policy or guard not in (None, "auto")):
+        from ipfn_fast.noise import estimate_noise
 
-            noise = estimate_noise(work) * unit_sphere(work).scale
+        noise = estimate_noise(work) * unit_sphere(work).scale
+    first_norm, share = None, 1.0
+    if policy:
+        first_norm = normalization or network_normalization(work, num_threads=num_threads)
         share = blend_share(noise / first_norm.scale)
 
     def passes(side: str | None) -> np.ndarray:
