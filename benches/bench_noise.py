@@ -1,14 +1,17 @@
 """The noise estimate (``ipfn_fast.noise.estimate_noise``): its time and reading with and
-without one of its thinning rules, side by side in one run.
+without one of its rules, side by side in one run.
 
-Usage: python benches/bench_noise.py [--rule dense|sized] [--sizes 50000,1000000]
+Usage: python benches/bench_noise.py [--rule dense|sized|oriented] [--sizes 50000,1000000]
                                      [--noise 0.002,0.01,0.02] [--repeats 3]
 
 Cloud: N points on a unit sphere with Gaussian noise of the given stds (fractions of the
 radius), float64. ``--rule dense`` (default): "without" sets ``noise._DENSE_RATIO`` to
 infinity, so a dense cloud is never read again on a thinned subset (v0.18's estimate);
 ``--rule sized``: ``noise._SIZED_RELIABLE`` to infinity, so v0.18's sized reading is taken
-from the full cloud's fits and never thinned. Both estimates are printed (over the true std),
+from the full cloud's fits and never thinned; ``--rule oriented``: v0.20's orientation
+readings are not computed (``noise._query_normals`` and ``noise._orientation_reading``
+replaced by no-ops; the rule then never applies, which on these isotropic clouds it never
+does anyway). Both estimates are printed (over the true std),
 which differ only where the rule changed the reading. Medians of ``--repeats`` runs after
 one warm-up; both variants alternate in the same process.
 """
@@ -26,8 +29,8 @@ def main() -> int:
     parser.add_argument("--sizes", default="50000,1000000")
     parser.add_argument("--noise", default="0.002,0.01,0.02")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--rule", default="dense", choices=["dense", "sized"],
-                        help="the thinning rule that the compared variant turns off")
+    parser.add_argument("--rule", default="dense", choices=["dense", "sized", "oriented"],
+                        help="the rule that the compared variant turns off")
     args = parser.parse_args()
     try:
         sizes = [int(float(s)) for s in args.sizes.split(",")]
@@ -41,17 +44,25 @@ def main() -> int:
     from ipfn_fast import noise
     from ipfn_fast.geometry import unit_sphere
 
-    name = {"dense": "_DENSE_RATIO", "sized": "_SIZED_RELIABLE"}[args.rule]
+    if args.rule == "oriented":
+        off = {"_query_normals": lambda *_: None, "_orientation_reading": lambda *_: (0.0, 0.0)}
+        label = "noise._query_normals and noise._orientation_reading = no-ops"
+    else:
+        name = {"dense": "_DENSE_RATIO", "sized": "_SIZED_RELIABLE"}[args.rule]
+        off = {name: float("inf")}
+        label = f"noise.{name} = inf"
 
     def without_thinning(points):
-        saved = getattr(noise, name)
-        setattr(noise, name, float("inf"))
+        saved = {key: getattr(noise, key) for key in off}
+        for key, value in off.items():
+            setattr(noise, key, value)
         try:
             return noise.estimate_noise(points)
         finally:
-            setattr(noise, name, saved)
+            for key, value in saved.items():
+                setattr(noise, key, value)
 
-    print(f"rule: {args.rule} (without it: noise.{name} = inf)\n")
+    print(f"rule: {args.rule} (without it: {label})\n")
     print("| points | noise | with s | without s | the rule's cost s | estimate / truth: with, "
           "without |")
     print("|---|---|---|---|---|---|")

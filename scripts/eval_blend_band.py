@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from eval_guard import SHAPES, select_meshes
+from eval_guard import SHAPES, noise_levels, select_meshes
 
 BANDS = "0.6:0.9,0.55:1.0,0.65:0.85,0.5:1.1,0.6:1.0"
 
@@ -73,12 +73,7 @@ def main() -> int:
     parser.add_argument("--meshes", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared/data/meshes")
     args = parser.parse_args()
-    try:
-        levels = [float(x) for x in args.noise.split(",") if x.strip()]
-    except ValueError:
-        parser.error(f"--noise must be a comma list of numbers; got {args.noise!r}")
-    if not levels or not all(0 < x < 1 for x in levels):
-        parser.error(f"--noise must be fractions in (0, 1); got {args.noise!r}")
+    levels = noise_levels(parser, args.noise)
     if args.resolution < 100:
         parser.error(f"--resolution must be at least 100 points; got {args.resolution}")
     bands = parse_bands(args.bands)

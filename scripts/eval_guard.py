@@ -52,6 +52,18 @@ def select_meshes(folder: Path, shapes: str) -> list[Path]:
     return [p for p in files if p.stem in wanted]
 
 
+def noise_levels(parser: argparse.ArgumentParser, text: str) -> list[float]:
+    """``--noise``: a comma list of noise scales, each a fraction in (0, 1) (else the
+    parser's error naming the option)."""
+    try:
+        levels = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        parser.error(f"--noise must be a comma list of numbers; got {text!r}")
+    if not levels or not all(0 < x < 1 for x in levels):
+        parser.error(f"--noise must be fractions in (0, 1); got {text!r}")
+    return levels
+
+
 def _weights_file(path: str) -> str:
     """A loadable weights file: shipped names and model files as they are; a training
     checkpoint (tensors + optimiser state) exported beside itself first."""
@@ -86,6 +98,9 @@ def main() -> None:
                         help="comma list of NAME=WEIGHTS (a shipped name or a .safetensors path)")
     parser.add_argument("--noise", default="0,0.001,0.0025,0.005,0.01,0.02,0.025")
     parser.add_argument("--samplings", default="poisson,scanline")
+    parser.add_argument("--kind", default="gaussian",
+                        help="noise kind of ipfn_fast.noise.add_noise (default gaussian; "
+                             "--noise gives its scale)")
     parser.add_argument("--resolution", type=int, default=10000)
     parser.add_argument("--caps", default="1.5,2,3", help="plain caps to try ('' for none)")
     parser.add_argument("--policy-lownoise", default="",
@@ -112,7 +127,11 @@ def main() -> None:
         f"{w}{suffix}" for w in weights
                                               for suffix in ("", *(f" cap {c:g}" for c in caps))]
     meshes = select_meshes(args.meshes, args.shapes)
-    specs = [("gaussian", float(s)) for s in args.noise.split(",")]
+    from ipfn_fast.noise import NOISE_KINDS
+
+    if args.kind not in NOISE_KINDS:
+        parser.error(f"--kind must be one of {', '.join(NOISE_KINDS)}; got {args.kind!r}")
+    specs = [(args.kind, float(s)) for s in args.noise.split(",")]
     jet = jet_method(12)
     rows: dict[tuple[str, str], list[float]] = {}
     for c in evaluation_clouds(meshes, [args.resolution], specs, args.samplings.split(",")):

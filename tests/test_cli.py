@@ -362,6 +362,22 @@ def test_eval_sampling_patterns_noise_zero_and_the_harm_table(tmp_path, mesh_dir
     assert "--sampling" in capsys.readouterr().err
 
 
+def test_eval_takes_every_noise_kind_and_its_help_names_them(tmp_path, mesh_dir, capsys):
+    from ipfn_fast.noise import NOISE_KINDS
+
+    assert cli.main(["eval", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(kind in text for kind in NOISE_KINDS)
+    args = ["eval", "--meshes", str(mesh_dir), "--resolutions", "500", "--noise",
+            "range:0.01,laplace:0.005", "--methods", "noisy", "--out", str(tmp_path / "o"),
+            "--quiet"]
+    assert cli.main(args) == 0
+    table = capsys.readouterr().out
+    assert "500 range 1%" in table and "500 laplace 0.5%" in table
+    assert cli.main([*args[:5], "--noise", "pink:0.01"]) == 2
+    assert "--noise" in capsys.readouterr().err
+
+
 def test_guard_option_reaches_denoise(tmp_path, fake, organized_pcd):
     out = tmp_path / "g.pcd"
     assert cli.main(["denoise", str(organized_pcd), str(out), "--guard", "1.5",

@@ -64,6 +64,30 @@ def test_uniform_ball(cloud):
     np.testing.assert_allclose(off.mean(0), 0, atol=0.01 * s)
 
 
+def test_range_noise_lies_along_the_rays_from_one_sensor(cloud):
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import RANGE_SENSOR_DISTANCE
+
+    s = 0.01 * _radius(cloud)
+    off = add_noise(cloud, "range", 0.01, seed=6) - cloud
+    depth = np.linalg.norm(off, axis=1)
+    # The total variance of "gaussian" (3 s^2), all of it along one line per point ...
+    assert (depth**2).mean() == pytest.approx(3 * s**2, rel=0.01)
+    # ... and the lines meet in one sensor at RANGE_SENSOR_DISTANCE radii from the centre:
+    # the sensor lies on every point's line (least squares over the lines).
+    rays = off / depth[:, None]
+    proj = np.eye(3)[None] - rays[:, :, None] * rays[:, None, :]
+    sensor = np.linalg.solve(proj.sum(0), np.einsum("nij,nj->i", proj, cloud))
+    sphere = unit_sphere(cloud)
+    assert np.linalg.norm(sensor - sphere.center) == pytest.approx(
+        RANGE_SENSOR_DISTANCE * sphere.scale, rel=1e-6)
+    miss = np.linalg.norm(np.einsum("nij,nj->ni", proj, cloud - sensor), axis=1)
+    assert miss.max() < 1e-6 * sphere.scale
+    # The depth error is centred (its sign along the ray is symmetric).
+    signed = np.einsum("ni,ni->n", off, cloud - sensor) / np.linalg.norm(cloud - sensor, axis=1)
+    assert abs(signed.mean()) < 4 * np.sqrt(3) * s / np.sqrt(N)
+
+
 @pytest.mark.parametrize("kind", NOISE_KINDS)
 def test_deterministic_and_scale_invariant(kind):
     rng = np.random.default_rng(9)
@@ -112,6 +136,33 @@ def test_estimate_noise_reads_gaussian_std(n, scale):
     est = estimate_noise(noisy, num_threads=1)
     assert abs(est / scale - 1) < 0.2, est
     assert np.array_equal(noisy, before), "the input must not be modified"
+
+
+@pytest.mark.parametrize("scale", [0.0025, 0.01])
+def test_range_noise_is_read_from_the_orientation_of_its_spread(scale, monkeypatch):
+    """Depth error along the rays of one sensor leaves no noise across the faces the rays
+    graze: the 12-point fits' tests read those faces as the clean part of a mixed cloud
+    (0.15-0.18x the per-axis std on this torus) unless the spread is explained by the
+    surface's orientation (version 0.20), which Gaussian noise never is here."""
+    from ipfn_fast import noise as noise_module
+    from ipfn_fast.geometry import unit_sphere
+
+    clean = _torus(10000) * 7.0 + 100.0
+    ranged = add_noise(clean, "range", scale, seed=1)
+    isotropic = add_noise(clean, "gaussian", scale, seed=1)
+    readings = {}
+    for name, noisy in (("range", ranged), ("gaussian", isotropic)):
+        unit = unit_sphere(noisy).apply(noisy).astype(np.float32)
+        raw = noise_module._raw_noise_estimate(unit, (0.1, 0.05), 0.25, 1000, 0, 1)
+        readings[name] = (raw.orientation, estimate_noise(noisy, num_threads=1) / scale)
+    assert readings["range"][0] > noise_module._ORIENTED_RHO > 0.3 > readings["gaussian"][0]
+    assert 0.45 < readings["range"][1] < 1.2
+    assert abs(readings["gaussian"][1] - 1) < 0.2
+    # Without the rule (version 0.19) the range noise reads far too low, the Gaussian the same.
+    monkeypatch.setattr(noise_module, "_ORIENTED_RHO", float("inf"))
+    monkeypatch.setattr(noise_module, "_ORIENTED_RHO_WIDE", float("inf"))
+    assert estimate_noise(ranged, num_threads=1) / scale < 0.3
+    assert estimate_noise(isotropic, num_threads=1) / scale == readings["gaussian"][1]
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.005, 0.02])

@@ -505,7 +505,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--sampling", default="poisson",
                    help="comma-separated sampling patterns: poisson (the paper's), uniform, "
                         "uneven, scanline")
-    e.add_argument("--noise", default="gaussian:0.01,gaussian:0.02,gaussian:0.025")
+    e.add_argument("--noise", default="gaussian:0.01,gaussian:0.02,gaussian:0.025",
+                   help="comma-separated KIND:SCALE, SCALE a fraction of the unit-sphere "
+                        "radius; KIND: gaussian, cov, discrete, laplace, uniform_ball, range "
+                        "(depth error along the rays from one sensor; "
+                        "ipfn_fast.noise.add_noise)")
     e.add_argument("--methods", default="ipfn,jet,noisy",
                    help="comma-separated: ipfn, jet, bilateral, noisy")
     e.add_argument("--jet-k", default="24", help="comma-separated k values for jet smoothing")

@@ -19,7 +19,10 @@ __all__ = ["COV_MATRIX", "NOISE_KINDS", "add_noise", "estimate_noise", "parse_no
 #: Correlation of the non-isotropic Gaussian model; its covariance is ``s^2 * COV_MATRIX``.
 COV_MATRIX = np.array([[1.0, -0.5, -0.25], [-0.5, 1.0, -0.25], [-0.25, -0.25, 1.0]])
 
-NOISE_KINDS = ("gaussian", "cov", "discrete", "laplace", "uniform_ball")
+NOISE_KINDS = ("gaussian", "cov", "discrete", "laplace", "uniform_ball", "range")
+
+#: Distance of the ``"range"`` model's sensor from the cloud's centre, in unit-sphere radii.
+RANGE_SENSOR_DISTANCE = 3.0
 
 
 def _unit_sphere_radius(points: np.ndarray) -> float:
@@ -43,7 +46,11 @@ def add_noise(points, kind: str = "gaussian", scale: float = 0.01, seed: int = 0
             - ``"discrete"``: offset +-s along one axis, each of the 6 choices with
               probability 0.1, no offset with probability 0.4;
             - ``"laplace"``: i.i.d. Laplace(0, s) per coordinate;
-            - ``"uniform_ball"``: uniform in the ball of radius s.
+            - ``"uniform_ball"``: uniform in the ball of radius s;
+            - ``"range"``: a range sensor's depth error, N(0, 3 s^2) along each point's ray
+              from one sensor ``RANGE_SENSOR_DISTANCE`` unit-sphere radii from the cloud's
+              centre in a direction drawn from ``seed`` (the total variance of
+              ``"gaussian"``, all of it along the rays).
         scale: s as a fraction of the cloud's unit-sphere radius (0.01 = 1 %), >= 0.
         seed: seed of the ``numpy.random.Generator``; same seed, same noise.
 
@@ -78,6 +85,16 @@ def add_noise(points, kind: str = "gaussian", scale: float = 0.01, seed: int = 0
         offset[np.flatnonzero(moved), axis] = sign * s
     elif kind == "laplace":
         offset = rng.laplace(0.0, s, size=(n, 3)) if s > 0 else np.zeros((n, 3))
+    elif kind == "range":
+        view = rng.standard_normal(3)
+        view /= np.linalg.norm(view)
+        if s > 0:
+            sphere = unit_sphere(arr)
+            rays = arr - (sphere.center + RANGE_SENSOR_DISTANCE * sphere.scale * view)
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)  # (a point is never the sensor)
+            offset = rays * (rng.standard_normal(n) * np.sqrt(3.0) * s)[:, None]
+        else:
+            offset = np.zeros((n, 3))
     else:  # uniform_ball: uniform direction, radius s * U^(1/3) gives uniform volume density
         direction = rng.standard_normal((n, 3))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
@@ -119,6 +136,16 @@ class _Readings(NamedTuple):
     #: The median distance from a query to its farthest neighbour (the ``_MAX_NEIGHBOURS``-th,
     #: or the cloud's last): how far the balls reach at most.
     reach: float
+    #: The rank correlation of the 12-point fits' residual variances with the quadratic
+    #: form of the queries' normals that fits them best (least squares; 0 where either is
+    #: constant): how much of their spread the orientation of the surface explains.
+    orientation: float
+    #: That form's noise reading: the square root of a third of its trace (the per-axis
+    #: std of isotropic noise of the same total variance; 0 where the trace is negative).
+    oriented: float
+    #: The same two of fits to the 24 nearest points (``_ORIENTED_NEIGHBOURS``).
+    orientation_wide: float
+    oriented_wide: float
 
 
 def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
@@ -151,8 +178,67 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
                                     num_threads)
     q02, q05, q50 = np.sqrt(np.quantile(small, (0.02, 0.05, 0.5)))
     spacing = float(np.median(np.sqrt(d2[:, min(_SMALL_NEIGHBOURS, k) - 1])))
+    # How far those fits' spread follows the surface's orientation (and, for scan lines,
+    # whose 12 nearest points span few rows, the same of fits to 24 points).
+    size = min(_ORIENTED_NEIGHBOURS, k)
+    wide = _core.quadric_variances(unit, idx, d2, np.float32(0.0), size, num_threads)
+    local = unit[idx].astype(np.float64) - unit[queries][:, None].astype(np.float64)
+    normal = _query_normals(local, d2, radii[0])
     return _Readings(readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0, kurtosis,
-                     spacing, float(np.median(np.sqrt(d2[:, k - 1]))))
+                     spacing, float(np.median(np.sqrt(d2[:, k - 1]))),
+                     *_orientation_reading(normal, local[:, :min(_SMALL_NEIGHBOURS, k)], small),
+                     *_orientation_reading(normal, local[:, :size], wide))
+
+
+def _query_normals(local: np.ndarray, d2: np.ndarray, radius: float) -> np.ndarray:
+    """``(Q, 3)`` unit normals: PCA of each query's neighbours within ``radius`` (at least
+    ``_MIN_NEIGHBOURS``), from ``local`` ``(Q, K, 3)`` float64 neighbours relative to their
+    query (which keeps the sums of squares well conditioned) and their ``d2`` ``(Q, K)``."""
+    inside = d2 <= radius * radius
+    inside[:, :_MIN_NEIGHBOURS] = True
+    weight = inside.astype(np.float64)
+    count = weight.sum(1)
+    first = np.matmul(weight[:, None, :], local)[:, 0]  # (Q, 3); batched matmuls, not einsum
+    second = np.matmul(local.transpose(0, 2, 1) * weight[:, None, :], local)
+    scatter = second - first[:, :, None] * first[:, None, :] / count[:, None, None]
+    return np.linalg.eigh(scatter)[1][:, :, 0]
+
+
+def _orientation_reading(normal: np.ndarray, fitted_points: np.ndarray,
+                         variances: np.ndarray) -> tuple[float, float]:
+    """How far the residual variances ``(Q,)`` of quadric fits to ``fitted_points``
+    ``(Q, M, 3)`` (each query's M nearest) follow the orientation of the surface (the
+    queries' ``normal`` ``(Q, 3)``), and the noise that reads: ``(rank correlation, std)``.
+
+    Noise of covariance C (unit-sphere units) leaves a variance of ``n^T C n`` across a
+    surface of normal n: all of it facing the noise's direction and none edge-on, so range
+    noise (a depth error along the sensor's rays) reads clean on the faces the rays graze.
+    The least-squares form ``n^T A n`` over the normals and the rank correlation of the
+    variances with it tell that spread apart from structure; the std is
+    ``sqrt(trace(A) / 3)``."""
+    # Only fits whose points spread over the surface in both directions: on a thin
+    # neighbourhood (one or two scan lines) noise along one direction moves every point
+    # across the line as much as off the surface, and a quadric takes it for a tilt.
+    few = fitted_points - fitted_points.mean(1)[:, None]
+    planar = np.linalg.eigvalsh(np.matmul(few.transpose(0, 2, 1), few))
+    wide = planar[:, 1] >= _ORIENTED_WIDE * planar[:, 2]
+    if wide.sum() < 24:  # (too few fits to rank)
+        return 0.0, 0.0
+    x, y, z = normal[wide].T
+    form = np.stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z], axis=1)
+    values = np.asarray(variances, dtype=np.float64)[wide]
+    coef = np.linalg.lstsq(form, values, rcond=None)[0]
+    fitted = form @ coef
+    if np.ptp(fitted) <= 0 or np.ptp(values) <= 0:
+        return 0.0, 0.0
+
+    def ranks(v: np.ndarray) -> np.ndarray:
+        order = np.empty(v.size)
+        order[np.argsort(v, kind="stable")] = np.arange(v.size)
+        return order
+
+    rho = float(np.corrcoef(ranks(values), ranks(fitted))[0, 1])
+    return rho, float(np.sqrt(max(coef[:3].sum(), 0.0) / 3.0))
 
 
 def _sheet_factor(kurtosis: float) -> float:
@@ -260,6 +346,49 @@ _DENSE_RATIO = 0.15
 _DENSE_MIN_POINTS = 100_000
 
 
+#: Noise whose share across the surface follows the surface's orientation (range noise, a
+#: depth error along the sensor's rays: all of it across faces that face the sensor, none
+#: across faces it grazes) reads clean where the rays graze, and the 12-point fits' tests
+#: take those faces for the clean part of a mixed cloud: on the 42 development meshes at
+#: 10K points with range noise of 0.25-1 % (``add_noise(kind="range")``) the estimate read
+#: a median 0.30-0.33x the per-axis std (scan lines 0.01-0.03x). Where the rank
+#: correlation of those fits' residual variances with a quadratic form of the normals is
+#: above this (``_Readings.orientation``; range noise at 1 %: medians 0.62 on Poisson-disk
+#: samples, 0.39 on scan lines; isotropic noise, Gaussian at 0-2.5 %, Laplace or uniform at
+#: 0.1-1 %: medians 0.07-0.11, but up to 0.57 on Poisson-disk and 0.65 on scan-line samples,
+#: clean ones included, where structure follows the orientation: the tests below decide) ...
+_ORIENTED_RHO = 0.5
+#: ... and the form's reading is at least this share of the balls' raw reading (clean CAD
+#: parts whose pockets or faces correlate with their orientation read 0.11-0.25 of their
+#: balls: their structure, not noise, fills the balls) ...
+_ORIENTED_BALLS = 0.5
+#: The fits taken for those readings: the second over the first in-plane eigenvalue of
+#: their points at least this (on scan lines with range noise, the thinner 12-point ones
+#: read 0.02-0.19x the noise across the surface, the others 0.98x; Gaussian noise 1.1-1.2x).
+_ORIENTED_WIDE = 0.3
+#: Where the 12-point fits fail the test, fits to this many points (on scan lines their 12
+#: nearest points span one to three rows and follow the noise; range noise at 0.25-1 %: a
+#: median rank correlation of 0.31-0.39 with 12 points, 0.54-0.65 with 24) ...
+_ORIENTED_NEIGHBOURS = 24
+#: ... with this bound on their rank correlation (range noise at 1 % on scan lines: a
+#: median 0.65; isotropic noise as above: medians 0.12-0.21, up to 0.68) ...
+_ORIENTED_RHO_WIDE = 0.6
+#: ... and their reading at most this many times the 12-point form's: 24 points also span
+#: structure that follows the orientation (a CAD part's faces: a turned part with uniform
+#: noise of 0.045 % per axis read 0.38 % from them, a thin-walled box's scan lines at 0.5 %
+#: range noise 1.1 %), which the 12-point fits hold less of (that part: 0.000 %).
+_ORIENTED_WIDE_BOUND = 1.5
+#: ... where the estimate is below this share of it (the faces the rays graze read a
+#: median 0.15-0.33x the per-axis std; a thin-walled box's scan lines with correlated
+#: Gaussian noise of 0.5 %, read 0.555 %, pass the two tests above with their walls: 0.88 %,
+#: and came out 2.0x their input instead of 0.91x) ...
+_ORIENTED_BELOW = 0.5
+#: ... the estimate is raised to that reading, bounded by this many times the balls' own
+#: reading without the structure tests, which reads such noise at 0.5-0.8x (the quarter of
+#: the balls it takes face away from the sensor) and structure at 1-4x
+#: (docs/results/noise_range_v020.txt).
+_ORIENTED_PLAIN = 1.5
+
 #: Residual kurtosis of the lowest quarter of the full-radius balls. Gaussian noise on the
 #: training meshes' Poisson-disk and scan-line samples at 10K points, 0.25-2.5 %: medians
 #: 2.57-3.1; thin walls below the sampling's resolution (box, a 3 mm tray, a thin rod; read
@@ -295,7 +424,17 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     for their size (the noise over the 12th neighbour's distance; read on a random half,
     quarter, ... of the cloud where that share reads above 0.25, beyond which the fits
     follow the noise), that reading is returned: CAD parts whose balls hold pockets and
-    edges at 0.75-1.5 % noise. Last, on a cloud so dense that the 256 nearest points reach
+    edges at 0.75-1.5 % noise. Noise whose share across the surface follows the surface's
+    orientation (a range sensor's depth error along its rays leaves none across the faces
+    the rays graze, which those tests read as the clean part of a mixed cloud) is read from
+    that dependence: where the 12-point fits' residual variances follow a quadratic form of
+    the queries' normals (rank correlation above 0.5; for scan lines, whose 12 nearest
+    points span few rows, fits to 24 points above 0.6) and the form reads at least half of
+    the balls' raw reading, an estimate below half the form's reading (the square root of
+    a third of its trace) is raised to it, at most 1.5x the balls' reading without the
+    structure tests
+    (version 0.20; range noise at 1 % on the development meshes: a median 0.32x -> 0.87x
+    the per-axis std on Poisson-disk samples). Last, on a cloud so dense that the 256 nearest points reach
     less than ``radius``, where the estimate or the balls' reading is above 0.15x that reach
     (noise large against the shrunk balls, which then read low: a 1M-point sphere at 2 %
     read 0.61x, and the 12-point fits lower still: m60 at 1 % 0.20x), it is read again on a
@@ -317,7 +456,8 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
             kurtosis (thin walls, version 0.5), the easing of the half-radius reading
             (version 0.5) and the 12-point fits (mixed clouds, the lowest levels, version
             0.4; noise small against their size, version 0.5; calibrated for their size,
-            version 0.18) and the dense clouds' re-reading (version 0.19). False gives
+            version 0.18), the dense clouds' re-reading (version 0.19) and the
+            orientation of the noise's spread (version 0.20). False gives
             version 0.3's estimate: ``denoise``'s
             second-pass test reads its filtered output with it, as its thresholds were
             chosen with it (a filtered surface is smooth and its residuals are not noise's).
@@ -401,6 +541,21 @@ def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries
         sized = _sized_reading(unit, raw, int(num_queries), int(seed), num_threads)
         if sized is not None and sized * _SIZED_BELOW < estimate:
             estimate = sized
+    # Noise whose share across the surface follows its orientation (a range sensor's depth
+    # error) reads clean on the faces it runs along: where the estimate is far below the
+    # form's reading, that reading instead, no more than 1.5x what the balls read without
+    # the structure tests.
+    form = None
+    if raw.orientation > _ORIENTED_RHO and raw.oriented >= _ORIENTED_BALLS * raw_full:
+        form = raw.oriented
+    elif (raw.orientation_wide > _ORIENTED_RHO_WIDE
+          and raw.oriented_wide >= _ORIENTED_BALLS * raw_full):
+        form = min(raw.oriented_wide, _ORIENTED_WIDE_BOUND * raw.oriented)
+    if structure_tests and form is not None and estimate < _ORIENTED_BELOW * form:
+        plain = _calibrated(raw_full)
+        if half * _THIN_RATIO < plain and half < _THIN_MAX:
+            plain = half
+        estimate = max(estimate, min(form, _ORIENTED_PLAIN * plain))
     # Noise large against balls that a dense cloud shrank: read a subset whose balls reach
     # the radius again (a 1M-point sphere at 2 %: 0.61x -> ~0.9x; docs/results/noise_dense_v019.txt).
     n = unit.shape[0]
