@@ -362,6 +362,10 @@ _ORIENTED_RHO = 0.5
 #: parts whose pockets or faces correlate with their orientation read 0.11-0.25 of their
 #: balls: their structure, not noise, fills the balls) ...
 _ORIENTED_BALLS = 0.5
+#: ... and at most this many times it (range noise on the 42 meshes: a median 1.18x, 99 %
+#: below 3.9x; an airborne LiDAR tile, autzen_trim.laz, reads 18x: its 12-point fits hold
+#: the trees' and roofs' edges, which the balls' low quantile leaves out) ...
+_ORIENTED_BALLS_MAX = 4.0
 #: The fits taken for those readings: the second over the first in-plane eigenvalue of
 #: their points at least this (on scan lines with range noise, the thinner 12-point ones
 #: read 0.02-0.19x the noise across the surface, the others 0.98x; Gaussian noise 1.1-1.2x).
@@ -429,11 +433,11 @@ def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
     the rays graze, which those tests read as the clean part of a mixed cloud) is read from
     that dependence: where the 12-point fits' residual variances follow a quadratic form of
     the queries' normals (rank correlation above 0.5; for scan lines, whose 12 nearest
-    points span few rows, fits to 24 points above 0.6) and the form reads at least half of
-    the balls' raw reading, an estimate below half the form's reading (the square root of
+    points span few rows, fits to 24 points above 0.6) and the form reads 0.5-4x the
+    balls' raw reading, an estimate below half the form's reading (the square root of
     a third of its trace) is raised to it, at most 1.5x the balls' reading without the
     structure tests
-    (version 0.20; range noise at 1 % on the development meshes: a median 0.32x -> 0.87x
+    (version 0.20; range noise at 1 % on the development meshes: a median 0.33x -> 0.85x
     the per-axis std on Poisson-disk samples). Last, on a cloud so dense that the 256 nearest points reach
     less than ``radius``, where the estimate or the balls' reading is above 0.15x that reach
     (noise large against the shrunk balls, which then read low: a 1M-point sphere at 2 %
@@ -545,11 +549,13 @@ def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries
     # error) reads clean on the faces it runs along: where the estimate is far below the
     # form's reading, that reading instead, no more than 1.5x what the balls read without
     # the structure tests.
+    def plausible(reading: float) -> bool:  # against the balls' raw reading
+        return _ORIENTED_BALLS * raw_full <= reading <= _ORIENTED_BALLS_MAX * raw_full
+
     form = None
-    if raw.orientation > _ORIENTED_RHO and raw.oriented >= _ORIENTED_BALLS * raw_full:
+    if raw.orientation > _ORIENTED_RHO and plausible(raw.oriented):
         form = raw.oriented
-    elif (raw.orientation_wide > _ORIENTED_RHO_WIDE
-          and raw.oriented_wide >= _ORIENTED_BALLS * raw_full):
+    elif raw.orientation_wide > _ORIENTED_RHO_WIDE and plausible(raw.oriented_wide):
         form = min(raw.oriented_wide, _ORIENTED_WIDE_BOUND * raw.oriented)
     if structure_tests and form is not None and estimate < _ORIENTED_BELOW * form:
         plain = _calibrated(raw_full)
