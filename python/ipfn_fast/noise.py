@@ -149,9 +149,11 @@ class _Readings(NamedTuple):
 
 
 def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: float,
-                        num_queries: int, seed: int, num_threads: int) -> _Readings:
+                        num_queries: int, seed: int, num_threads: int,
+                        orientation: bool = True) -> _Readings:
     """Uncalibrated readings on unit-sphere points (one kNN query for all); see
-    :func:`estimate_noise`."""
+    :func:`estimate_noise`. ``orientation``: also the orientation readings (only the
+    structure tests use them; else they are 0)."""
     from ipfn_fast import _core, ops
 
     n = unit.shape[0]
@@ -180,14 +182,16 @@ def _raw_noise_estimate(unit: np.ndarray, radii: tuple[float, ...], quantile: fl
     spacing = float(np.median(np.sqrt(d2[:, min(_SMALL_NEIGHBOURS, k) - 1])))
     # How far those fits' spread follows the surface's orientation (and, for scan lines,
     # whose 12 nearest points span few rows, the same of fits to 24 points).
-    size = min(_ORIENTED_NEIGHBOURS, k)
-    wide = _core.quadric_variances(unit, idx, d2, np.float32(0.0), size, num_threads)
-    local = unit[idx].astype(np.float64) - unit[queries][:, None].astype(np.float64)
-    normal = _query_normals(local, d2, radii[0])
+    oriented = (0.0, 0.0, 0.0, 0.0)
+    if orientation:
+        size = min(_ORIENTED_NEIGHBOURS, k)
+        wide = _core.quadric_variances(unit, idx, d2, np.float32(0.0), size, num_threads)
+        local = unit[idx].astype(np.float64) - unit[queries][:, None].astype(np.float64)
+        normal = _query_normals(local, d2, radii[0])
+        oriented = (*_orientation_reading(normal, local[:, :min(_SMALL_NEIGHBOURS, k)], small),
+                    *_orientation_reading(normal, local[:, :size], wide))
     return _Readings(readings, float(q02), float(q05 / q50) if q50 > 0 else 0.0, kurtosis,
-                     spacing, float(np.median(np.sqrt(d2[:, k - 1]))),
-                     *_orientation_reading(normal, local[:, :min(_SMALL_NEIGHBOURS, k)], small),
-                     *_orientation_reading(normal, local[:, :size], wide))
+                     spacing, float(np.median(np.sqrt(d2[:, k - 1]))), *oriented)
 
 
 def _query_normals(local: np.ndarray, d2: np.ndarray, radius: float) -> np.ndarray:
@@ -499,7 +503,7 @@ def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries
     result in its units); ``thin_dense``: the dense-cloud rule (``_DENSE_RATIO``) may read
     it again, once, on a thinned subset."""
     raw = _raw_noise_estimate(unit, (radius, 0.5 * radius), quantile, num_queries, seed,
-                              num_threads)
+                              num_threads, orientation=structure_tests)
     (raw_full, raw_half), kurtosis = raw.balls, raw.kurtosis
     # Thin walls whose two faces share every ball read as noise; the residuals' shape tells
     # them apart (two sheets: kurtosis near 1; noise: near 3) and leaves the noise's share.
@@ -511,13 +515,7 @@ def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries
     # switches to the smaller ball (chair_model at noise 0: 2.26 % -> 0.05 %). Above 1 % the
     # half-radius fit starts to follow the noise itself and reads low: keep the full one
     # (eased from 1 to 1.5 %; version 0.3 stepped at 1 %).
-    estimate = full
-    if half * _THIN_RATIO < full:
-        if structure_tests:
-            ease = min(1.0, max(0.0, (half - _THIN_MAX) / (_THIN_EASED - _THIN_MAX)))
-        else:
-            ease = 0.0 if half < _THIN_MAX else 1.0
-        estimate = half + ease * (full - half)
+    estimate = _ball_reading(full, half, eased=structure_tests)
     # Mixed clouds (most balls structure, some clean): the cleanest balls bound the noise.
     # Seen on 14 of the 34 training meshes when clean (1002_tray_bottom's scan, fixed_top,
     # octagonal_pocket: 0.26-0.83 % -> 0.00 %) and on two CAD parts at 0.1 % noise (0.41
@@ -549,18 +547,10 @@ def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries
     # error) reads clean on the faces it runs along: where the estimate is far below the
     # form's reading, that reading instead, no more than 1.5x what the balls read without
     # the structure tests.
-    def plausible(reading: float) -> bool:  # against the balls' raw reading
-        return _ORIENTED_BALLS * raw_full <= reading <= _ORIENTED_BALLS_MAX * raw_full
-
-    form = None
-    if raw.orientation > _ORIENTED_RHO and plausible(raw.oriented):
-        form = raw.oriented
-    elif raw.orientation_wide > _ORIENTED_RHO_WIDE and plausible(raw.oriented_wide):
-        form = min(raw.oriented_wide, _ORIENTED_WIDE_BOUND * raw.oriented)
-    if structure_tests and form is not None and estimate < _ORIENTED_BELOW * form:
-        plain = _calibrated(raw_full)
-        if half * _THIN_RATIO < plain and half < _THIN_MAX:
-            plain = half
+    form = _oriented_form(raw) if structure_tests else None
+    if form is not None and estimate < _ORIENTED_BELOW * form:
+        # (the balls' reading without the structure tests: version 0.3's estimate)
+        plain = _ball_reading(_calibrated(raw_full), half, eased=False)
         estimate = max(estimate, min(form, _ORIENTED_PLAIN * plain))
     # Noise large against balls that a dense cloud shrank: read a subset whose balls reach
     # the radius again (a 1M-point sphere at 2 %: 0.61x -> ~0.9x; docs/results/noise_dense_v019.txt).
@@ -575,6 +565,35 @@ def _estimate_unit(unit: np.ndarray, radius: float, quantile: float, num_queries
             return _estimate_unit(unit[rows], radius, quantile, num_queries, seed,
                                   num_threads, structure_tests, thin_dense=False)
     return estimate
+
+
+def _ball_reading(full: float, half: float, eased: bool) -> float:
+    """The balls' reading from the calibrated ``full``- and ``half``-radius readings: the
+    full one, or where it is more than ``_THIN_RATIO`` times the half one (thin parts in
+    the balls), the half one below ``_THIN_MAX``, eased to the full one by ``_THIN_EASED``
+    (``eased``, version 0.5) or stepped there (version 0.3)."""
+    if not half * _THIN_RATIO < full:
+        return full
+    if eased:
+        ease = min(1.0, max(0.0, (half - _THIN_MAX) / (_THIN_EASED - _THIN_MAX)))
+    else:
+        ease = 0.0 if half < _THIN_MAX else 1.0
+    return half + ease * (full - half)
+
+
+def _oriented_form(raw: _Readings) -> float | None:
+    """The orientation form's noise reading where it passes the tests of ``_ORIENTED_RHO``
+    (else those of the 24-point fits, ``_ORIENTED_RHO_WIDE``, bounded by
+    ``_ORIENTED_WIDE_BOUND`` times the 12-point reading) and reads between
+    ``_ORIENTED_BALLS`` and ``_ORIENTED_BALLS_MAX`` times the balls' raw reading; else None."""
+    def plausible(reading: float) -> bool:
+        return _ORIENTED_BALLS * raw.balls[0] <= reading <= _ORIENTED_BALLS_MAX * raw.balls[0]
+
+    if raw.orientation > _ORIENTED_RHO and plausible(raw.oriented):
+        return raw.oriented
+    if raw.orientation_wide > _ORIENTED_RHO_WIDE and plausible(raw.oriented_wide):
+        return min(raw.oriented_wide, _ORIENTED_WIDE_BOUND * raw.oriented)
+    return None
 
 
 def _size_share(reading: float) -> float:
