@@ -143,6 +143,24 @@
 #     scripts/train_default.sh --k 24 --sigma-range 0.005,0.02 --range-noise-share 0 \
 #     --low-share 0 --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 \
 #     --seed 7 --steps 20000 --ema 0.995 --raw-every 0
+# v0.21: the patch frame (ModelConfig.frame = "pca": every patch turned into its principal
+# frame, normal along z, before the network sees it, and the output turned back). Run v22_pca,
+# v0.1 fine-tuned in that frame (log only):
+#   RUN_DIR=runs/v22_pca PRESET=lite LR=5e-5 LOSS_BALANCE=noise BALANCE_FLOOR=0.005 \
+#     VAL_EVERY=100 PATIENCE=3 INIT_FROM=python/ipfn_fast/weights/default.safetensors \
+#     scripts/train_default.sh --sigma-range 0.005,0.02 --range-noise-share 0 --low-share 0 \
+#     --clean-share 0 --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 \
+#     --steps 20000 --ema 0.995 --raw-every 0 --frame pca
+# and an A/B from scratch on v0.1's recipe (Poisson-disk only, noise 0.5-2 %, the paper's
+# loss) with the moving average, side by side at one thread each, ARM = none, pca or
+# pca_spin (FRAME = "none", "pca", "pca --frame-spin"; logs only):
+#   RUN_DIR=runs/v23_scratch_ARM PRESET=lite PATCH_RADIUS=none LR=5e-4 LOSS_BALANCE=none \
+#     VAL_EVERY=100 PATIENCE=3 HOURS=1.75 scripts/train_default.sh --samplings poisson \
+#     --sigma-range 0.005,0.02 --range-noise-share 0 --low-share 0 --clean-share 0 \
+#     --val-settings poisson:0.01,poisson:0.02,scanline:0.015 --seed 7 --steps 2900 \
+#     --ema 0.995 --raw-every 0 --threads 1 --frame FRAME
+# v23_scratch_none then went on from step 2900 with both threads: the same command without
+# --threads 1, with --steps 8000 HOURS=0.85 and --set-lr 2.5e-4.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

@@ -322,3 +322,61 @@ def test_precision_option(cloud, model):
     # The plain module runs bf16 under autocast.
     plain = run(cloud, model, precision="bfloat16", fast=False)
     assert np.linalg.norm(plain - f32, axis=1).mean() < 0.2 * moved_f32
+
+
+def _rotation(seed: int) -> np.ndarray:
+    q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))
+    q *= np.sign(np.diag(r))
+    return q * np.sign(np.linalg.det(q))  # proper: det +1
+
+
+def test_patch_frames_are_proper_rotations_that_turn_with_the_patch():
+    """geometry.patch_frames: orthonormal, det +1, the normal of a noisy plane along z, and
+    turning a patch by Q turns its frame by Q (so the network sees the same points)."""
+    rng = np.random.default_rng(3)
+    # A tilted, slightly bent strip: spreads 1 > 0.4 >> 0.02 along its own axes.
+    local = rng.standard_normal((2, 300, 3)) * np.array([1.0, 0.4, 0.02])
+    local[..., 2] += 0.05 * local[..., 0] ** 2
+    tilt = _rotation(1)
+    rel = local @ tilt.T
+    frames = geometry.patch_frames(rel)
+    assert frames.shape == (2, 3, 3) and frames.dtype == np.float32
+    for f in frames.astype(np.float64):
+        np.testing.assert_allclose(f.T @ f, np.eye(3), atol=1e-6)
+        assert np.linalg.det(f) == pytest.approx(1.0, abs=1e-6)
+        # The frame's z is the strip's normal (the tilt's third column, either sign).
+        assert abs(f[:, 2] @ tilt[:, 2]) > 0.999
+    q = _rotation(2)
+    turned = geometry.patch_frames(rel @ q.T)
+    np.testing.assert_allclose(turned, q @ frames, atol=1e-5)
+    np.testing.assert_allclose(np.matmul(rel @ q.T, turned), np.matmul(rel, frames), atol=1e-5)
+    with pytest.raises(ValueError, match="rel must be a"):
+        geometry.patch_frames(rel[0])
+
+
+def test_pca_frame_makes_the_network_independent_of_orientation(cloud, model):
+    """With ``frame="pca"`` filter_patches turns every patch into its principal frame and
+    the output back: a turned cloud filters to the turned output (the same network in the
+    cloud's own frame does not), and it is the reference network on the turned patches."""
+    from dataclasses import replace
+
+    turned_net = IterativePFN(replace(model.config, frame="pca"))
+    turned_net.load_state_dict(model.state_dict())
+    turned_net.eval()
+    unit, _ = pipeline.normalize(cloud)
+    plan = pipeline.plan_patches(unit, PATCH)
+    q = _rotation(4).astype(np.float32)
+    for net, equivariant in ((turned_net, True), (model, False)):
+        base = pipeline.filter_patches(net, unit, plan)
+        rotated = pipeline.filter_patches(net, np.ascontiguousarray(unit @ q.T), plan)
+        error = np.abs(rotated - base @ q.T).max()
+        assert (error < 1e-4) == equivariant, (net.config.frame, error)
+    # The wiring, against the reference formulas on patches turned by hand.
+    seeds = unit[plan.seeds][:, None]
+    scales = geometry.patch_scales(plan.sq_dists, model.config.patch_radius)[:, None, None]
+    rel = (unit[plan.indices] - seeds) / scales
+    frames = geometry.patch_frames(rel)
+    with torch.inference_mode():
+        inside = turned_net(torch.from_numpy(np.matmul(rel, frames)), reference=True).numpy()
+    expected = np.matmul(inside, frames.transpose(0, 2, 1)) * scales + seeds
+    assert_mostly_close(pipeline.filter_patches(turned_net, unit, plan), expected, 1.0)

@@ -109,6 +109,13 @@ def test_config_round_trip_and_validation():
         config_from_preset("huge")
     with pytest.raises(ValueError, match="num_modules"):
         ModelConfig(num_modules=0)
+    # The patch frame: files written before it existed load as "none" (the shipped v0.1
+    # and v0.2 weights); an unknown frame is refused by name.
+    legacy = {key: value for key, value in config.to_dict().items() if key != "frame"}
+    assert ModelConfig.from_dict(legacy).frame == "none"
+    assert ModelConfig.from_dict({**legacy, "frame": "pca"}).frame == "pca"
+    with pytest.raises(ValueError, match="frame must be one of"):
+        ModelConfig(frame="normal")
 
 
 def test_paper_architecture_matches_spec():

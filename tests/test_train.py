@@ -238,6 +238,38 @@ def test_patches_are_centred_scaled_and_weighted(tiny_mesh, tmp_path):
     np.testing.assert_array_equal(noisy, again[0])
 
 
+def test_pca_frame_patches_lie_in_the_noisy_patchs_principal_frame(tiny_mesh, tmp_path):
+    """With ``frame="pca"`` the sampler turns both halves of a pair by the noisy patch's
+    frame, as filter_patches turns the patch at inference: the same pair as without the
+    frame, turned by one proper rotation, with the noisy members' covariance diagonal and
+    its spread largest along x and smallest along z."""
+    plain = _trainer(tiny_mesh, tmp_path).sampler.patch(5)
+    turned = _trainer(tiny_mesh, tmp_path, model=replace(TINY, frame="pca")).sampler.patch(5)
+    rot, *_ = np.linalg.lstsq(plain[0].astype(np.float64), turned[0].astype(np.float64), rcond=None)
+    np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-4)
+    assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-4)
+    np.testing.assert_allclose(plain[1] @ rot, turned[1], atol=1e-5)  # the clean half too
+    np.testing.assert_array_equal(plain[2], turned[2])
+    assert plain[3] == turned[3]
+    cov = np.cov(turned[0].T.astype(np.float64))
+    np.testing.assert_allclose(cov - np.diag(np.diag(cov)), 0, atol=1e-6)
+    assert cov[0, 0] >= cov[1, 1] >= cov[2, 2]
+    # frame_spin: the same pair turned about the frame's z (and sometimes upside down).
+    flips = set()
+    for index in range(5, 13):
+        fixed = _trainer(tiny_mesh, tmp_path, model=replace(TINY, frame="pca")).sampler.patch(index)
+        spun = _trainer(tiny_mesh, tmp_path, model=replace(TINY, frame="pca"),
+                        frame_spin=True).sampler.patch(index)
+        spin, *_ = np.linalg.lstsq(fixed[0].astype(np.float64), spun[0].astype(np.float64),
+                                   rcond=None)
+        np.testing.assert_allclose(spin.T @ spin, np.eye(3), atol=1e-4)
+        assert np.linalg.det(spin) == pytest.approx(1.0, abs=1e-4)
+        assert abs(spin[2, 2]) == pytest.approx(1.0, abs=1e-4)  # the normal stays the axis
+        np.testing.assert_allclose(fixed[1] @ spin, spun[1], atol=1e-5)
+        flips.add(bool(spin[2, 2] < 0))
+    assert flips == {True, False}
+
+
 def test_legacy_models_see_unscaled_patches(tiny_mesh, tmp_path):
     legacy = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16,
                                 decoder_widths=(8,), patch_radius=None)
@@ -285,8 +317,9 @@ def test_clouds_denser_than_the_rule_are_seen_enlarged(tiny_mesh, tmp_path):
 
 def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
     """--sigma-range, --low-share, --clean-share, --range-noise-share, --freeze-norm and
-    --val-settings reach the run's
-    TrainConfig (saved in its checkpoint) and its log; bad values name the flag."""
+    --val-settings reach the run's TrainConfig (saved in its checkpoint) and its log,
+    --frame its model config; bad values name the flag (--frame-spin without --frame pca
+    too)."""
     from ipfn_fast import cli
 
     val_mesh = tmp_path / "torus.obj"
@@ -299,8 +332,11 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
                      "--sigma-range", "0.004,0.012", "--low-share", "0.5",
                      "--clean-share", "0.2", "--range-noise-share", "0.6", "--freeze-norm",
                      "--val-settings", "scanline:0.003,poisson:0.005",
-                     "--shell-share", "0.3", "--shell-thickness", "0.02,0.04"])
+                     "--shell-share", "0.3", "--shell-thickness", "0.02,0.04",
+                     "--frame", "pca"])
     assert code == 0
+    model_config = read_checkpoint(out / "checkpoint.safetensors")[1]["model_config"]
+    assert model_config["frame"] == "pca"
     assert list((out / "cache").glob("ico.obj.400.0.shell*.npy"))  # the bank drew shells
     header = (out / "log.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["val_cd_scanline@0.003", "val_cd_poisson@0.005"]
@@ -316,6 +352,12 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
         assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                          flag, value]) == 2
         assert flag in capsys.readouterr().err
+    assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
+                     "--frame", "normal"]) == 2
+    assert "--frame" in capsys.readouterr().err
+    assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
+                     "--frame-spin"]) == 2
+    assert "--frame-spin" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
 def test_identity_start_leaves_patches_unchanged(tiny_mesh, tmp_path):
@@ -590,6 +632,12 @@ def test_init_from_weights_starts_a_new_run(tiny_mesh, tmp_path):
     assert other_k.init_from.endswith(f"(k {TINY.k} -> {TINY.k + 4})")
     for (name, pa), (_, pb) in zip(source.model.state_dict().items(),
                                    other_k.model.state_dict().items()):
+        assert torch.equal(pa, pb), name
+    # Another patch frame: the run sets it, the weights carry over.
+    turned = _trainer(tiny_mesh, tmp_path / "turned", model=replace(TINY, frame="pca"))
+    turned.init_weights_from(tmp_path / "w.safetensors")
+    for (name, pa), (_, pb) in zip(source.model.state_dict().items(),
+                                   turned.model.state_dict().items()):
         assert torch.equal(pa, pb), name
     # --widen: a wider network starts from the narrower one's function.
     wider = config_from_preset("lite", k=8, encoder_widths=(8, 12), embed_dim=24,

@@ -9,7 +9,8 @@ that centre) and on what happens to a cloud without extent (a ``ValueError``).
 patch is scaled so that its farthest member lies at :data:`PATCH_RADIUS` from its seed.
 That makes what the network sees independent of the cloud's global extent (a 1000-point
 patch of a 10 km LiDAR strip looks like a patch of a statuette) and of how a huge cloud is
-tiled. Torch-free.
+tiled. :func:`patch_frames` is the optional third half (``ModelConfig.frame = "pca"``):
+each patch turned into its principal frame. Torch-free.
 
 :func:`network_normalization` is what the shipped (unit-sphere) weights see: the unit
 sphere, unless the cloud is denser than any cloud of training, i.e. its median patch
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["DENSITY_PATCH", "MIN_PATCH_RADIUS", "PATCH_RADIUS", "Normalization", "median_patch_radius",
-           "network_normalization", "patch_scales", "unit_sphere"]
+           "network_normalization", "patch_frames", "patch_scales", "unit_sphere"]
 
 #: Radius of a patch as the network sees it (unit-sphere units of the paper's protocol).
 #: It is the geometric mean of the radii of 1000-point patches of the training meshes
@@ -184,3 +185,38 @@ def patch_scales(sq_dists: np.ndarray, patch_radius: float = PATCH_RADIUS) -> np
     scales = radius / float(patch_radius)
     scales[~(scales > 0)] = 1.0
     return scales.astype(np.float32)
+
+
+def patch_frames(rel: np.ndarray) -> np.ndarray:
+    """Per-patch rotations into the patch's principal frame: ``rel[b] @ frames[b]`` has its
+    largest spread along x and its smallest (the surface normal, for a patch of one
+    surface) along z.
+
+    The axes are the eigenvectors of the members' covariance about their mean. An
+    eigenvector's sign is arbitrary, so x and y point where the members' third moment
+    along them is positive (the side the patch's mass leans to; + where it is 0) and
+    z = x cross y, which makes every frame a proper rotation: the network sees a turned
+    patch, never a mirrored one. Deterministic, and it commutes with the cloud's
+    orientation: turning a patch by Q turns its frame by Q too, so ``rel @ frames`` is the
+    same (up to the sign rule's ties).
+
+    Args:
+        rel: ``(B, P, 3)`` patch members relative to their seed (any units).
+
+    Returns:
+        ``(B, 3, 3)`` float32 rotations, the frame's axes as columns; ``rel @ frames``
+        gives the members in the frame and ``x @ frames.transpose(0, 2, 1)`` turns
+        values of the frame back.
+    """
+    pts = np.asarray(rel, dtype=np.float64)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"rel must be a (B, P, 3) array, got shape {pts.shape}")
+    centred = pts - pts.mean(axis=1, keepdims=True)
+    cov = np.einsum("bpi,bpj->bij", centred, centred) / max(pts.shape[1], 1)
+    _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues: columns z, y, x
+    x, y = vectors[:, :, 2], vectors[:, :, 1]
+    for axis in (x, y):
+        third = np.einsum("bpi,bi->bp", centred, axis) ** 3
+        axis *= np.where(third.sum(axis=1) < 0, -1.0, 1.0)[:, None]
+    z = np.cross(x, y)
+    return np.stack([x, y, z], axis=2).astype(np.float32)

@@ -33,6 +33,7 @@ from ipfn_fast.geometry import (
     Normalization,
     median_patch_radius,
     network_normalization,
+    patch_frames,
     patch_scales,
     unit_sphere,
 )
@@ -306,7 +307,8 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
     """Run the network on every patch; returns filtered members in unit-sphere coordinates.
 
     Each patch is translated so its seed is the origin, scaled to the model's
-    ``config.patch_radius`` (when it has one), filtered, and mapped back.
+    ``config.patch_radius`` (when it has one), turned into its principal frame (when
+    ``config.frame`` is ``"pca"``), filtered, and mapped back.
 
     On the CPU the fused network runs batches in ``cpu_workers`` threads with one torch
     thread each, instead of splitting every op over all cores: an EdgeConv forward is
@@ -345,6 +347,7 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
     fast = isinstance(network, FastIterativePFN)
     k = network.config.k
     radius = network.config.patch_radius
+    frame = network.config.frame
     out = torch.empty((num_patches, size, 3), dtype=torch.float32, device=device)
     starts = range(0, num_patches, batch_size)
     workers = max(1, int(cpu_workers or torch.get_num_threads()))
@@ -363,6 +366,11 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
             # The network sees every patch at the radius it was trained on.
             scales = patch_scales(plan.sq_dists[start:stop], radius)
             rel /= scales[:, None, None]
+        frames = None
+        if frame == "pca":
+            # The network sees every patch in its principal frame (normal along z) ...
+            frames = patch_frames(rel)
+            rel = np.ascontiguousarray(np.matmul(rel, frames))
         patches = torch.from_numpy(rel)
         with torch.inference_mode():
             if fast:
@@ -378,6 +386,8 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                 with torch.autocast(device.type, dtype=autocast_dtype,
                                     enabled=autocast_dtype != torch.float32):
                     filtered = network(patches.to(device)).float()
+            if frames is not None:  # ... and its output is turned back.
+                filtered = torch.matmul(filtered.float(), torch.from_numpy(frames).to(device).transpose(1, 2))
             if radius is not None:
                 filtered = filtered * torch.from_numpy(scales).to(device)[:, None, None]
             seeds_t = torch.from_numpy(seeds_xyz).to(device, non_blocking=True)

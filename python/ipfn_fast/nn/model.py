@@ -14,7 +14,10 @@ from torch import Tensor, nn
 from ipfn_fast.geometry import PATCH_RADIUS
 from ipfn_fast.nn.layers import DynamicEdgeConv
 
-__all__ = ["PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
+#: The patch frames a network can be trained in (:attr:`ModelConfig.frame`).
+FRAMES = ("none", "pca")
+
+__all__ = ["FRAMES", "PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,12 @@ class ModelConfig:
             output do not depend on the cloud's extent, units or tiling; the presets use
             :data:`ipfn_fast.geometry.PATCH_RADIUS`. None: patches stay in the cloud's
             unit-sphere units (the paper's normalisation; weights of version 0.1).
+        frame: how patches are turned before the network sees them. ``"none"``: as they
+            lie in the cloud (the paper; the network must learn every orientation from
+            training's random rotations). ``"pca"``: into the patch's principal frame
+            (:func:`ipfn_fast.geometry.patch_frames`: the largest spread along x, the
+            normal along z), and the network's output turned back, so that its input
+            and output do not depend on the cloud's orientation.
     """
 
     num_modules: int = 4
@@ -45,6 +54,7 @@ class ModelConfig:
     decoder_widths: tuple[int, ...] = (256, 128)
     preset: str = "custom"
     patch_radius: float | None = None
+    frame: str = "none"
 
     def __post_init__(self) -> None:
         if self.num_modules < 1:
@@ -58,6 +68,8 @@ class ModelConfig:
         if self.patch_radius is not None and not (
                 isinstance(self.patch_radius, (int, float)) and self.patch_radius > 0):
             raise ValueError(f"patch_radius must be None or a positive number, got {self.patch_radius!r}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         # JSON round trips give lists: keep the dataclass hashable and comparable.
         object.__setattr__(self, "encoder_widths", tuple(int(w) for w in self.encoder_widths))
         object.__setattr__(self, "decoder_widths", tuple(int(w) for w in self.decoder_widths))

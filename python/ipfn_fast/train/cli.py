@@ -25,6 +25,12 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--patch-radius", default=None,
                         help="override the input scaling: a radius (each patch scaled to it) "
                              "or 'none' (the whole cloud's unit sphere, as the v0.1 weights)")
+    parser.add_argument("--frame", default=None, choices=["none", "pca"],
+                        help="override the patch frame: 'pca' turns every patch into its "
+                             "principal frame (normal along z) before the network sees it")
+    parser.add_argument("--frame-spin", action="store_true",
+                        help="with --frame pca: turn each training patch by a random angle "
+                             "about its normal (and half the time upside down)")
     parser.add_argument("--resolutions", default="10000,30000,50000")
     parser.add_argument("--samplings", default="poisson,uniform,uneven,scanline",
                         help="surface sampling patterns of the training clouds")
@@ -179,7 +185,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         except ValueError:
             raise ValueError(f"--patch-radius must be a number or 'none', "
                              f"got {args.patch_radius!r}") from None
+    if args.frame is not None:
+        overrides["frame"] = args.frame
     model_config = config_from_preset(args.preset, **overrides)
+    if args.frame_spin and model_config.frame != "pca":
+        raise ValueError("--frame-spin turns patches about their principal frame's normal: "
+                         "it needs --frame pca")
     samplings = tuple(s for s in args.samplings.split(",") if s)
     weights = TrainConfig().sampling_weights
     train_config = TrainConfig(patch_size=args.patch_size, batch_size=args.batch_size, lr=args.lr,
@@ -194,6 +205,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                                val_every=args.val_every,
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
+                               frame_spin=args.frame_spin,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})
     noise_options = _noise_options(args)
     if noise_options:

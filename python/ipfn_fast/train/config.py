@@ -59,6 +59,11 @@ class TrainConfig:
         shell_thickness: range of the walls' thickness, fraction of the unit-sphere radius
             (one thickness per mesh and resolution, drawn by the bank).
         scale_range: random scale augmentation.
+        frame_spin: for a network with ``frame="pca"`` only: each training patch, once in
+            its principal frame, turned by a random angle about z and, half the time,
+            upside down (a half turn about x), so the network still learns every in-plane
+            orientation and both sides of the surface and only the normal's direction is
+            fixed for it (inference uses the frame as it is).
         loss: "adaptive" (L_a, paper) or "fixed" (L_b ablation: clean target at every t).
         target: what a clean target (the last IterationModule's, or every one's with
             ``loss="fixed"``) asks of a point: "nearest" (the paper: the nearest clean
@@ -115,6 +120,7 @@ class TrainConfig:
     shell_share: float = 0.0
     shell_thickness: tuple[float, float] = (0.01, 0.05)
     scale_range: tuple[float, float] = (0.8, 1.2)
+    frame_spin: bool = False
     loss: str = "adaptive"
     target: str = "nearest"
     loss_balance: str = "none"

@@ -17,7 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from ipfn_fast import ops
-from ipfn_fast.geometry import PATCH_RADIUS, network_normalization, patch_scales, unit_sphere
+from ipfn_fast.geometry import (
+    PATCH_RADIUS,
+    network_normalization,
+    patch_frames,
+    patch_scales,
+    unit_sphere,
+)
 from ipfn_fast.train.config import SAMPLINGS, TrainConfig
 
 __all__ = [
@@ -250,14 +256,17 @@ class PatchSampler:
     (random sampling pattern, shape, rotation, scale, noise level and kind) every
     ``patches_per_cloud`` patches. With ``patch_radius`` set, each pair is scaled by the
     noisy patch's radius exactly as :func:`ipfn_fast.pipeline.filter_patches` scales
-    patches at inference (:func:`ipfn_fast.geometry.patch_scales`).
+    patches at inference (:func:`ipfn_fast.geometry.patch_scales`); with ``frame="pca"``
+    each pair is turned into the noisy patch's principal frame, as there
+    (:func:`ipfn_fast.geometry.patch_frames`).
     """
 
     def __init__(self, bank: CloudBank, config: TrainConfig,
-                 patch_radius: float | None = PATCH_RADIUS):
+                 patch_radius: float | None = PATCH_RADIUS, frame: str = "none"):
         self.bank = bank
         self.config = config
         self.patch_radius = patch_radius
+        self.frame = frame
         self._instances: dict[int, tuple[int, _Instance]] = {}
         self._density: dict[tuple[str, bool, int], float] = {}
         weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
@@ -331,6 +340,18 @@ class PatchSampler:
         if self.patch_radius is not None:
             s = float(patch_scales(sq, self.patch_radius)[0])
             noisy, clean, sigma0 = noisy / s, clean / s, sigma0 / s
+        if self.frame == "pca":
+            # Both turned by the noisy patch's frame, as filter_patches turns it.
+            rot = patch_frames(noisy[None])[0].astype(np.float64)
+            if cfg.frame_spin:  # drawn after the patch's other draws: its members are unchanged
+                angle = rng.uniform(0.0, 2.0 * np.pi)
+                cos, sin = np.cos(angle), np.sin(angle)
+                spin = np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
+                if rng.uniform() < 0.5:
+                    spin = spin @ np.diag([1.0, -1.0, -1.0])
+                rot = rot @ spin
+            rot = rot.astype(noisy.dtype)
+            noisy, clean = noisy @ rot, clean @ rot
         return noisy, clean, weights.astype(np.float32), sigma0
 
     def batch(self, step: int):

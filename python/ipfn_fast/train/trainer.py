@@ -213,7 +213,8 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, mode="min", factor=train_config.plateau_factor,
             patience=train_config.plateau_patience, min_lr=train_config.min_lr)
-        self.sampler = PatchSampler(bank, train_config, model_config.patch_radius)
+        self.sampler = PatchSampler(bank, train_config, model_config.patch_radius,
+                                    model_config.frame)
         self.val_banks = val_banks or {}
         self.step = 0
         self.train_seconds = 0.0
@@ -284,7 +285,8 @@ class Trainer:
             if self.config.norm_batches:
                 if self._norm_sampler is None:
                     self._norm_sampler = PatchSampler(self.sampler.bank, self.config,
-                                                      self.model_config.patch_radius)
+                                                      self.model_config.patch_radius,
+                                                      self.model_config.frame)
                 recalibrate_norm(self.model, self._norm_sampler, self.config.norm_batches,
                                  self._autocast, self.device)
             self.model.eval()
@@ -368,7 +370,8 @@ class Trainer:
     def init_weights_from(self, weights: str | Path, widen: bool = False) -> None:
         """Start a new run from the weights of a model file (``.safetensors`` of
         :func:`ipfn_fast.save_model` or a checkpoint): a warm start. The architecture must
-        match except for the input scaling (``patch_radius``), which this run's config sets,
+        match except for the input scaling (``patch_radius``) and the patch frame
+        (``frame``), which this run's config sets,
         and the graphs' ``k`` (no weight depends on it: the same weights at another k); with
         ``widen`` it may also be narrower (same T, k and layer counts), and the run
         starts from its function in this run's wider architecture
@@ -392,8 +395,10 @@ class Trainer:
             tensors, meta = read_checkpoint(weights)
             source = IterativePFN(ModelConfig.from_dict(meta["model_config"]))
             source.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        mine = replace(self.model_config, preset="custom", patch_radius=None)
-        theirs = replace(source.config, preset="custom", patch_radius=None)
+        # The input scaling and the patch frame are this run's to set: a network of another
+        # frame is a start that has seen every orientation (training's random rotations).
+        mine = replace(self.model_config, preset="custom", patch_radius=None, frame="none")
+        theirs = replace(source.config, preset="custom", patch_radius=None, frame="none")
         note = ""
         if mine != theirs and replace(theirs, k=mine.k) == mine:
             # Only the graphs' k differs: no weight depends on k (every edge shares one
