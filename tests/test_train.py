@@ -703,6 +703,11 @@ def test_resume_refuses_a_different_architecture(tiny_mesh, tmp_path):
     other = T.Trainer(config_from_preset("lite"), cfg, bank, tmp_path)
     with pytest.raises(ValueError, match="model config"):
         other.load()
+    # The patch frame is part of the architecture: the same weights in another frame are
+    # another function, so a run is not resumed in a frame it was not trained in.
+    turned = T.Trainer(replace(TINY, frame="pca"), cfg, bank, tmp_path)
+    with pytest.raises(ValueError, match="model config"):
+        turned.load()
 
 
 def test_trains_from_clean_point_clouds(tmp_path):
