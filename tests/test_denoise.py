@@ -9,6 +9,7 @@ import torch
 import trimesh
 from ipfn_fast import _reference, geometry, pipeline
 from ipfn_fast.nn import IterativePFN, config_from_preset
+from ipfn_fast.train.data import random_rotation
 
 PATCH = 200  # small patches keep the tests fast; the pipeline is size-generic
 
@@ -325,9 +326,7 @@ def test_precision_option(cloud, model):
 
 
 def _rotation(seed: int) -> np.ndarray:
-    q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))
-    q *= np.sign(np.diag(r))
-    return q * np.sign(np.linalg.det(q))  # proper: det +1
+    return random_rotation(np.random.default_rng(seed))
 
 
 def test_patch_frames_are_proper_rotations_that_turn_with_the_patch():
@@ -366,11 +365,16 @@ def test_pca_frame_makes_the_network_independent_of_orientation(cloud, model):
     unit, _ = pipeline.normalize(cloud)
     plan = pipeline.plan_patches(unit, PATCH)
     q = _rotation(4).astype(np.float32)
-    for net, equivariant in ((turned_net, True), (model, False)):
+    outputs = {}
+    for net in (turned_net, model):
         base = pipeline.filter_patches(net, unit, plan)
         rotated = pipeline.filter_patches(net, np.ascontiguousarray(unit @ q.T), plan)
-        error = np.abs(rotated - base @ q.T).max()
-        assert (error < 1e-4) == equivariant, (net.config.frame, error)
+        outputs[net.config.frame] = (rotated, base @ q.T)
+    # In the frame: equal up to float32 rounding (a few rows of a near-tied neighbour or
+    # sign rule may differ more); in the cloud's own frame every row moves (0.4-1.0 here).
+    assert_mostly_close(*outputs["pca"], 1.0)
+    rotated, expected = outputs["none"]
+    assert np.median(np.abs(rotated - expected).max(axis=-1)) > 0.1
     # The wiring, against the reference formulas on patches turned by hand.
     seeds = unit[plan.seeds][:, None]
     scales = geometry.patch_scales(plan.sq_dists, model.config.patch_radius)[:, None, None]

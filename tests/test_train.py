@@ -238,6 +238,17 @@ def test_patches_are_centred_scaled_and_weighted(tiny_mesh, tmp_path):
     np.testing.assert_array_equal(noisy, again[0])
 
 
+def _proper_rotation_between(pair, turned_pair) -> np.ndarray:
+    """The map from a sampler pair to the same pair turned (fitted on the noisy half),
+    asserted to be a proper rotation that turns the clean half alike."""
+    rot, *_ = np.linalg.lstsq(pair[0].astype(np.float64), turned_pair[0].astype(np.float64),
+                              rcond=None)
+    np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-4)
+    assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-4)
+    np.testing.assert_allclose(pair[1] @ rot, turned_pair[1], atol=1e-5)
+    return rot
+
+
 def test_pca_frame_patches_lie_in_the_noisy_patchs_principal_frame(tiny_mesh, tmp_path):
     """With ``frame="pca"`` the sampler turns both halves of a pair by the noisy patch's
     frame, as filter_patches turns the patch at inference: the same pair as without the
@@ -245,10 +256,7 @@ def test_pca_frame_patches_lie_in_the_noisy_patchs_principal_frame(tiny_mesh, tm
     its spread largest along x and smallest along z."""
     plain = _trainer(tiny_mesh, tmp_path).sampler.patch(5)
     turned = _trainer(tiny_mesh, tmp_path, model=replace(TINY, frame="pca")).sampler.patch(5)
-    rot, *_ = np.linalg.lstsq(plain[0].astype(np.float64), turned[0].astype(np.float64), rcond=None)
-    np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-4)
-    assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-4)
-    np.testing.assert_allclose(plain[1] @ rot, turned[1], atol=1e-5)  # the clean half too
+    _proper_rotation_between(plain, turned)
     np.testing.assert_array_equal(plain[2], turned[2])
     assert plain[3] == turned[3]
     cov = np.cov(turned[0].T.astype(np.float64))
@@ -260,12 +268,8 @@ def test_pca_frame_patches_lie_in_the_noisy_patchs_principal_frame(tiny_mesh, tm
         fixed = _trainer(tiny_mesh, tmp_path, model=replace(TINY, frame="pca")).sampler.patch(index)
         spun = _trainer(tiny_mesh, tmp_path, model=replace(TINY, frame="pca"),
                         frame_spin=True).sampler.patch(index)
-        spin, *_ = np.linalg.lstsq(fixed[0].astype(np.float64), spun[0].astype(np.float64),
-                                   rcond=None)
-        np.testing.assert_allclose(spin.T @ spin, np.eye(3), atol=1e-4)
-        assert np.linalg.det(spin) == pytest.approx(1.0, abs=1e-4)
+        spin = _proper_rotation_between(fixed, spun)
         assert abs(spin[2, 2]) == pytest.approx(1.0, abs=1e-4)  # the normal stays the axis
-        np.testing.assert_allclose(fixed[1] @ spin, spun[1], atol=1e-5)
         flips.add(bool(spin[2, 2] < 0))
     assert flips == {True, False}
 

@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DENSITY_PATCH", "MIN_PATCH_RADIUS", "PATCH_RADIUS", "Normalization", "median_patch_radius",
-           "network_normalization", "patch_frames", "patch_scales", "unit_sphere"]
+__all__ = ["DENSITY_PATCH", "FRAMES", "MIN_PATCH_RADIUS", "PATCH_RADIUS", "Normalization",
+           "median_patch_radius", "network_normalization", "patch_frames", "patch_scales",
+           "unit_sphere"]
 
 #: Radius of a patch as the network sees it (unit-sphere units of the paper's protocol).
 #: It is the geometric mean of the radii of 1000-point patches of the training meshes
@@ -185,6 +186,10 @@ def patch_scales(sq_dists: np.ndarray, patch_radius: float = PATCH_RADIUS) -> np
     scales = radius / float(patch_radius)
     scales[~(scales > 0)] = 1.0
     return scales.astype(np.float32)
+
+#: The patch frames a network can see its patches in (``ModelConfig.frame``): ``"none"``,
+#: as they lie in the cloud, or ``"pca"``, turned by :func:`patch_frames`.
+FRAMES = ("none", "pca")
 
 
 def patch_frames(rel: np.ndarray) -> np.ndarray:

@@ -11,13 +11,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ipfn_fast.geometry import PATCH_RADIUS
+from ipfn_fast.geometry import FRAMES, PATCH_RADIUS
 from ipfn_fast.nn.layers import DynamicEdgeConv
 
-#: The patch frames a network can be trained in (:attr:`ModelConfig.frame`).
-FRAMES = ("none", "pca")
-
-__all__ = ["FRAMES", "PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
+__all__ = ["PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
 
 
 @dataclass(frozen=True)

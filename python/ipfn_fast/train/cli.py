@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ipfn_fast.geometry import FRAMES
+
 __all__ = ["build_parser", "main", "run_from_args"]
 
 
@@ -25,7 +27,7 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--patch-radius", default=None,
                         help="override the input scaling: a radius (each patch scaled to it) "
                              "or 'none' (the whole cloud's unit sphere, as the v0.1 weights)")
-    parser.add_argument("--frame", default=None, choices=["none", "pca"],
+    parser.add_argument("--frame", default=None, choices=FRAMES,
                         help="override the patch frame: 'pca' turns every patch into its "
                              "principal frame (normal along z) before the network sees it")
     parser.add_argument("--frame-spin", action="store_true",
