@@ -161,6 +161,19 @@
 #     --ema 0.995 --raw-every 0 --threads 1 --frame FRAME
 # v23_scratch_none then went on from step 2900 with both threads: the same command without
 # --threads 1, with --steps 8000 HOURS=0.85 and --set-lr 2.5e-4.
+# v0.22, noise conditioning (--noise-input: every module also sees the cloud's estimated
+# noise, read on each training cloud as denoise reads it). From scratch, the v23 command
+# with --noise-input (the same data stream; compared with v23_scratch_none's log):
+#   RUN_DIR=runs/v24_noise_scratch ... (the v23 command) ... --threads 1 --frame none --noise-input
+# then from step 2900 with --steps 8000 --set-lr 2.5e-4 (v23's schedule), stopped at 4740.
+# The same on v0.1's 27 meshes (checkpoint committed; resume with --steps 8000, without
+# --set-lr: the run is at 2.5e-4):
+#   RUN_DIR=runs/v26_noise_scratch27 VAL_EVERY=200 ... (the v24 command) ... --exclude \
+#     "$EVAL_MESHES",alligator.obj,beetle.obj,cheburashka.obj,homer.obj,woody.obj,ogre.obj,nefertiti.obj
+# (spell EVAL_MESHES out: --exclude replaces the script's). v0.1 fine-tuned with the
+# conditioning added (its maps start at zero): runs/v25a (LR=1e-4, --sigma-range
+# 0.005,0.025), v25 (LR=3e-5 --noise-lr-factor 30) and v25b (the same on 27 meshes), with
+#   INIT_FROM=python/ipfn_fast/weights/default.safetensors ... --noise-input (logs only).
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

@@ -384,3 +384,59 @@ def test_pca_frame_makes_the_network_independent_of_orientation(cloud, model):
         inside = turned_net(torch.from_numpy(np.matmul(rel, frames)), reference=True).numpy()
     expected = np.matmul(inside, frames.transpose(0, 2, 1)) * scales + seeds
     assert_mostly_close(pipeline.filter_patches(turned_net, unit, plan), expected, 1.0)
+
+
+def test_noise_conditioned_network_is_told_the_clouds_noise(cloud, model):
+    """denoise tells a noise-conditioned network (noise_input) the cloud's noise: the
+    estimate without ``noise`` (the same output as passing that estimate), ``noise``
+    where given; filter_patches scales it with each patch, as the patch."""
+    from dataclasses import replace
+
+    from ipfn_fast.noise import estimate_noise
+
+    net = IterativePFN(replace(model.config, noise_input=True))
+    net.load_state_dict(model.state_dict(), strict=False)
+    with torch.no_grad():
+        for module in net.iteration_modules:
+            module.noise_film.scale.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(1))
+            module.noise_film.shift.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(2))
+    net.eval()
+    read = estimate_noise(cloud) * _radius(cloud)
+    auto = run(cloud, net, guard=None, niters=1)
+    np.testing.assert_array_equal(auto, run(cloud, net, guard=None, niters=1, noise=read))
+    assert np.abs(run(cloud, net, guard=None, niters=1, noise=3 * read) - auto).max() > 1e-3 * _radius(cloud)
+    # Each later pass is told the noise left in what it filters (read on it), not the input's.
+    told = []
+    real = pipeline.filter_patches
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "filter_patches",
+                   lambda *a, noise=None, **kw: told.append(noise) or real(*a, noise=noise, **kw))
+        run(cloud, net, guard=None, niters=2)
+    assert told[0] == pytest.approx(read / _radius(cloud), rel=1e-6)
+    first_pass, _ = pipeline.normalize(auto.astype(np.float64))
+    assert told[1] == pytest.approx(pipeline._residual_noise(first_pass, -1), rel=1e-3)
+    assert abs(told[1] / told[0] - 1) > 0.01
+    # The wiring: the reference network on the scaled patches, told the noise scaled alike.
+    unit, _ = pipeline.normalize(cloud)
+    plan = pipeline.plan_patches(unit, PATCH)
+    sigma = 0.01
+    seeds = unit[plan.seeds][:, None]
+    scales = geometry.patch_scales(plan.sq_dists, model.config.patch_radius)
+    rel = (unit[plan.indices] - seeds) / scales[:, None, None]
+    with torch.inference_mode():
+        inside = net(torch.from_numpy(rel), reference=True,
+                     noise=torch.from_numpy(sigma / scales)).numpy()
+    expected = inside * scales[:, None, None] + seeds
+    assert_mostly_close(pipeline.filter_patches(net.fuse(), unit, plan, noise=sigma), expected, 1.0)
+    # A larger reading than noise_input_max is told as that cap.
+    capped = IterativePFN(replace(net.config, noise_input_max=0.005))
+    capped.load_state_dict(net.state_dict())
+    capped.eval()
+    np.testing.assert_array_equal(pipeline.filter_patches(capped.fuse(), unit, plan, noise=sigma),
+                                  pipeline.filter_patches(net.fuse(), unit, plan, noise=0.005))
+    with pytest.raises(ValueError, match="noise must be given"):
+        pipeline.filter_patches(net.fuse(), unit, plan)
+    with pytest.raises(ValueError, match="noise must be given"):
+        pipeline.filter_patches(model.fuse(), unit, plan, noise=sigma)
+    with pytest.raises(ValueError, match="noise is the guard's reference"):
+        run(cloud, model, guard=None, noise=read)

@@ -116,6 +116,52 @@ def test_config_round_trip_and_validation():
     assert ModelConfig.from_dict({**legacy, "frame": "pca"}).frame == "pca"
     with pytest.raises(ValueError, match="frame must be one of"):
         ModelConfig(frame="normal")
+    # The noise conditioning likewise: older files load without it; a non-bool is refused.
+    legacy = {key: value for key, value in config.to_dict().items() if key != "noise_input"}
+    assert ModelConfig.from_dict(legacy).noise_input is False
+    with pytest.raises(ValueError, match="noise_input must be True or False"):
+        ModelConfig(noise_input="yes")
+    with pytest.raises(ValueError, match="noise_input_max must be None or a positive number"):
+        ModelConfig(noise_input=True, noise_input_max=-0.01)
+
+
+def test_noise_conditioning_starts_as_the_identity_and_is_fused_exactly():
+    """A noise-conditioned network (noise_input) is at its start the same function as the
+    network without it, initialised alike (its maps are zero and draw no random numbers);
+    once trained its output depends on the noise it is told, the fused network computes the
+    same, and the noise argument is required where it is used and refused elsewhere."""
+    plain = small_moves(make_model("lite", k=8))
+    conditioned = small_moves(make_model("lite", k=8, noise_input=True))
+    for name, tensor in plain.state_dict().items():
+        assert torch.equal(tensor, conditioned.state_dict()[name]), name
+    x = real_patch(300).repeat(2, 1, 1)
+    noise = torch.tensor([0.005, 0.02])
+    with torch.no_grad():
+        assert torch.equal(conditioned(x, noise=noise), plain(x))
+        for module in conditioned.iteration_modules:
+            film = module.noise_film
+            film.scale.copy_(0.3 * torch.randn_like(film.scale))
+            film.shift.copy_(torch.randn_like(film.shift))
+        out = conditioned(x, noise=noise)
+        assert (out[0] - out[1]).abs().max() > 1e-3  # the same patch, told two noise levels
+        reference = conditioned(x, noise=noise, reference=True)
+    fused = conditioned.fuse()
+    torch.testing.assert_close(fused(x, noise=noise), reference, atol=1e-5, rtol=0)
+    torch.testing.assert_close(fused.with_precision(torch.bfloat16)(x, noise=noise), reference,
+                               atol=0.03, rtol=0)
+    # (the features: a clean patch is finite, log(0.05) below a just noisy one)
+    from ipfn_fast.nn.model import noise_features
+
+    phi = noise_features(torch.tensor([0.0, 0.0005, 0.01]))
+    assert torch.isfinite(phi).all() and phi[0, 0] < phi[1, 0] < phi[2, 0] == pytest.approx(0.0488, abs=1e-3)
+    for net in (conditioned, fused):
+        with pytest.raises(ValueError, match="pass noise"):
+            net(x)
+        with pytest.raises(ValueError, match=r"noise must have shape \(2,\)"):
+            net(x, noise=torch.tensor([0.01]))
+    for net in (plain, plain.fuse()):
+        with pytest.raises(ValueError, match="does not take it"):
+            net(x, noise=noise)
 
 
 def test_paper_architecture_matches_spec():

@@ -254,9 +254,9 @@ def test_non_finite_rows_pass_through(tmp_path):
     assert np.isfinite(np.delete(got, [5, 700, 4000], axis=0)).all()
 
 
-def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkeypatch):
-    """guard in a tiled run: one noise estimate (planning sample) for every tile, so the cap
-    is the same whatever the tile size; an explicit noise replaces it."""
+def _terrain_counting_estimates(tmp_path, monkeypatch):
+    """A 6000-point terrain file ``(path, points)`` and the list that collects the size of
+    every cloud ``estimate_noise`` is then called on."""
     from ipfn_fast import noise as noise_mod
 
     _, noisy = terrain(6000, seed=4)
@@ -266,6 +266,13 @@ def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkey
     real = noise_mod.estimate_noise
     monkeypatch.setattr(noise_mod, "estimate_noise",
                         lambda pts, **kw: estimates.append(len(pts)) or real(pts, **kw))
+    return src, noisy, estimates
+
+
+def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkeypatch):
+    """guard in a tiled run: one noise estimate (planning sample) for every tile, so the cap
+    is the same whatever the tile size; an explicit noise replaces it."""
+    src, noisy, estimates = _terrain_counting_estimates(tmp_path, monkeypatch)
     moves = {}
     for tile_points in (1500, 3000):
         out = tmp_path / f"g{tile_points}.npy"
@@ -283,6 +290,35 @@ def test_guard_caps_moves_with_one_noise_estimate_for_all_tiles(tmp_path, monkey
     # (float64 rounding at UTM coordinates: about 1e-9 m)
     assert np.linalg.norm(np.load(out) - noisy, axis=1).max() <= 0.01 + 1e-7
     assert len(estimates) == 2  # an explicit noise needs no estimate
+
+
+def test_noise_conditioned_weights_get_one_noise_estimate_for_all_tiles(tmp_path, monkeypatch):
+    """A noise-conditioned network (noise_input) is told the whole cloud's noise in every
+    tile, estimated once on the planning sample, also without a guard."""
+    import dataclasses
+
+    import torch
+    from ipfn_fast import IterativePFN, load_model
+
+    shipped = load_model()
+    model = IterativePFN(dataclasses.replace(shipped.config, noise_input=True)).eval()
+    model.load_state_dict(shipped.state_dict(), strict=False)
+    with torch.no_grad():
+        for module in model.iteration_modules:
+            module.noise_film.shift.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+    src, noisy, estimates = _terrain_counting_estimates(tmp_path, monkeypatch)
+    report = denoise_file(src, tmp_path / "out.npy", tile_points=1500, model=model, guard=None,
+                          **OPTS)
+    assert report.tiles > 1 and estimates == [6000]
+    # ... so the tiles filter as the whole cloud does (told the same noise).
+    denoise_file(src, tmp_path / "whole.npy", tile_points=10**9, model=model, guard=None, **OPTS)
+    tiled, whole = np.load(tmp_path / "out.npy"), np.load(tmp_path / "whole.npy")
+    moved = np.median(np.linalg.norm(whole - noisy, axis=1))
+    assert moved > 0 and np.median(np.linalg.norm(tiled - whole, axis=1)) <= 1e-6 * moved
+    estimates.clear()
+    denoise_file(src, tmp_path / "given.npy", tile_points=1500, model=model, guard=None,
+                 noise=0.05, **OPTS)
+    assert estimates == []  # an explicit noise needs no estimate
 
 
 def test_scale_follows_density_not_extent_nor_tiling():

@@ -226,7 +226,8 @@ def test_bank_draws_thin_walled_clouds_and_the_sampler_their_share(tiny_mesh, tm
 
 def test_patches_are_centred_scaled_and_weighted(tiny_mesh, tmp_path):
     trainer = _trainer(tiny_mesh, tmp_path)
-    noisy, clean, weights, sigma0 = trainer.sampler.patch(5)
+    noisy, clean, weights, sigma0, read = trainer.sampler.patch(5)
+    assert read is None  # read only for a noise-conditioned network
     assert noisy.shape == (64, 3) and clean.shape == (77, 3)
     np.testing.assert_allclose(noisy[0], 0, atol=1e-7)  # the seed is the first point
     # Scaled as at inference: the farthest member lies at the model's patch radius.
@@ -236,6 +237,64 @@ def test_patches_are_centred_scaled_and_weighted(tiny_mesh, tmp_path):
     # The stream is a pure function of the index: a fresh sampler gives the same patch.
     again = _trainer(tiny_mesh, tmp_path).sampler.patch(5)
     np.testing.assert_array_equal(noisy, again[0])
+
+
+def test_noise_conditioned_runs_read_each_clouds_noise_as_denoise_does(tiny_mesh, tmp_path):
+    """The sampler of a noise-conditioned network reads every noisy instance's noise with
+    estimate_noise (not the true std), scaled with each patch like the patch itself, and
+    draws nothing from the stream: its patches are those of the plain network."""
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import estimate_noise
+
+    plain = _trainer(tiny_mesh, tmp_path / "plain", sigma_range=(0.01, 0.02))
+    conditioned = _trainer(tiny_mesh, tmp_path / "cond", model=replace(TINY, noise_input=True),
+                           sigma_range=(0.01, 0.02), norm_batches=2)
+    sampler = conditioned.sampler
+    for index in (0, 5, 9):
+        noisy, clean, _, sigma0, read = sampler.patch(index)
+        same = plain.sampler.patch(index)
+        np.testing.assert_array_equal(noisy, same[0])
+        np.testing.assert_array_equal(clean, same[1])
+        inst = sampler._instance(index % 2, index % 2 + 2 * ((index // 2) // 4))
+        expected = estimate_noise(inst.noisy) * unit_sphere(inst.noisy).scale
+        # In network units: the patch's scale divides both the true and the read std.
+        assert read / sigma0 == pytest.approx(expected / inst.sigma0, rel=1e-6)
+        assert 0.5 < read / sigma0 < 2.0  # a reading, near the truth on a sphere
+    # ... and at most the network's noise_input_max, as inference tells it.
+    capped = _trainer(tiny_mesh, tmp_path / "capped", sigma_range=(0.01, 0.02),
+                      model=replace(TINY, noise_input=True, noise_input_max=0.001))
+    read = sampler._instance(1, 1 + 2 * ((5 // 2) // 4)).read  # patch 5's instance
+    assert read > 0.001
+    assert capped.sampler.patch(5)[4] == pytest.approx(sampler.patch(5)[4] * 0.001 / read, rel=1e-6)
+    # The conditioning has its own learning rate (noise_lr_factor), kept through set_lr and
+    # a checkpoint's round trip.
+    groups = conditioned.optimizer.param_groups
+    assert [g["lr"] for g in groups] == [1e-3] and len(plain.optimizer.param_groups) == 1
+    fast = _trainer(tiny_mesh, tmp_path / "fast", model=replace(TINY, noise_input=True),
+                    noise_lr_factor=10.0)
+    assert [g["lr"] for g in fast.optimizer.param_groups] == pytest.approx([1e-3, 1e-2])
+    assert all(".noise_film." in n for n, p in fast.model.named_parameters()
+               if any(p is q for q in fast.optimizer.param_groups[1]["params"]))
+    fast.train_step()
+    fast.set_lr(5e-4)
+    assert [g["lr"] for g in fast.optimizer.param_groups] == pytest.approx([5e-4, 5e-3])
+    fast.save()
+    again = _trainer(tiny_mesh, tmp_path / "fast", model=replace(TINY, noise_input=True),
+                     noise_lr_factor=10.0)
+    assert again.load() and [g["lr"] for g in again.optimizer.param_groups] == pytest.approx([5e-4, 5e-3])
+    # The cap on the noise told is no weight: a run resumes with the command line's.
+    recapped = _trainer(tiny_mesh, tmp_path / "fast", noise_lr_factor=10.0,
+                        model=replace(TINY, noise_input=True, noise_input_max=0.02))
+    assert recapped.load() and recapped.model_config.noise_input_max == 0.02
+    # Trained and validated (BatchNorm recalibration included) with the reading.
+    for _ in range(2):
+        loss, _ = conditioned.train_step()
+        assert np.isfinite(loss)
+    before = _norm_buffers(conditioned.model)
+    with conditioned.evaluation_weights():
+        pass
+    after = _norm_buffers(conditioned.model)
+    assert not all(torch.equal(a[0], b[0]) for a, b in zip(before, after))
 
 
 def _proper_rotation_between(pair, turned_pair) -> np.ndarray:
@@ -322,7 +381,7 @@ def test_clouds_denser_than_the_rule_are_seen_enlarged(tiny_mesh, tmp_path):
 def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
     """--sigma-range, --low-share, --clean-share, --range-noise-share, --freeze-norm and
     --val-settings reach the run's TrainConfig (saved in its checkpoint) and its log,
-    --frame its model config; bad values name the flag (--frame-spin without --frame pca
+    --frame and --noise-input its model config; bad values name the flag (--frame-spin without --frame pca
     too)."""
     from ipfn_fast import cli
 
@@ -337,10 +396,11 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
                      "--clean-share", "0.2", "--range-noise-share", "0.6", "--freeze-norm",
                      "--val-settings", "scanline:0.003,poisson:0.005",
                      "--shell-share", "0.3", "--shell-thickness", "0.02,0.04",
-                     "--frame", "pca"])
+                     "--frame", "pca", "--noise-input"])
     assert code == 0
     model_config = read_checkpoint(out / "checkpoint.safetensors")[1]["model_config"]
-    assert model_config["frame"] == "pca"
+    assert model_config["frame"] == "pca" and model_config["noise_input"] is True
+    assert model_config["noise_input_max"] == 0.012  # told at most the top of --sigma-range
     assert list((out / "cache").glob("ico.obj.400.0.shell*.npy"))  # the bank drew shells
     header = (out / "log.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["val_cd_scanline@0.003", "val_cd_poisson@0.005"]
@@ -359,6 +419,10 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
     assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                      "--frame", "normal"]) == 2
     assert "--frame" in capsys.readouterr().err
+    for flags in (["--noise-lr-factor", "10"], ["--noise-input", "--noise-lr-factor", "0"]):
+        assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
+                         *flags]) == 2
+        assert "--noise-lr-factor" in capsys.readouterr().err
     assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                      "--frame-spin"]) == 2
     assert "--frame-spin" in capsys.readouterr().err and not (tmp_path / "bad").exists()
@@ -408,7 +472,8 @@ class _FixedBatches:
     def batch(self, index):
         self.asked.append(index)
         g = np.random.default_rng(index % 1000)
-        return (torch.from_numpy(g.normal(size=(2, 40, 3)).astype(np.float32)),)
+        noisy = torch.from_numpy(g.normal(size=(2, 40, 3)).astype(np.float32))
+        return noisy, None, None, None, None  # (clean, weights, sigma0, read: unused)
 
 
 def _norm_buffers(model):
@@ -643,6 +708,24 @@ def test_init_from_weights_starts_a_new_run(tiny_mesh, tmp_path):
     for (name, pa), (_, pb) in zip(source.model.state_dict().items(),
                                    turned.model.state_dict().items()):
         assert torch.equal(pa, pb), name
+    # Noise conditioning: a network without it starts one with it, as the same function
+    # (the conditioning's maps start at zero); the way back is refused.
+    conditioned = _trainer(tiny_mesh, tmp_path / "cond", model=replace(TINY, noise_input=True))
+    conditioned.init_weights_from(tmp_path / "w.safetensors")
+    batch = conditioned.sampler.batch(0)
+    assert batch[4] is not None and batch[4].shape == (2,)
+    source.model.eval()
+    conditioned.model.eval()
+    with torch.no_grad():
+        assert torch.equal(conditioned.model(batch[0], noise=batch[4]), source.model(batch[0]))
+    conditioned.model.train()
+    conditioned.train_step()
+    assert any(p.abs().sum() > 0 for n, p in conditioned.model.named_parameters()
+               if ".noise_film." in n)  # ... and it learns to use the noise
+    ipfn_fast.save_model(conditioned.model, tmp_path / "cond.safetensors")
+    with pytest.raises(ValueError, match="noise-conditioned"):
+        _trainer(tiny_mesh, tmp_path / "back").init_weights_from(tmp_path / "cond.safetensors")
+    source.model.train()
     # --widen: a wider network starts from the narrower one's function.
     wider = config_from_preset("lite", k=8, encoder_widths=(8, 12), embed_dim=24,
                                decoder_widths=(12,))
@@ -712,6 +795,9 @@ def test_resume_refuses_a_different_architecture(tiny_mesh, tmp_path):
     turned = T.Trainer(replace(TINY, frame="pca"), cfg, bank, tmp_path)
     with pytest.raises(ValueError, match="model config"):
         turned.load()
+    conditioned = T.Trainer(replace(TINY, noise_input=True), cfg, bank, tmp_path)
+    with pytest.raises(ValueError, match="model config"):
+        conditioned.load()
 
 
 def test_trains_from_clean_point_clouds(tmp_path):

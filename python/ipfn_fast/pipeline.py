@@ -39,7 +39,7 @@ from ipfn_fast.geometry import (
 )
 from ipfn_fast.interop import foreign_cloud
 from ipfn_fast.nn.fast import FastIterativePFN
-from ipfn_fast.nn.model import IterativePFN
+from ipfn_fast.nn.model import IterativePFN, told_noise
 from ipfn_fast.nn.precision import PRECISIONS, resolve_precision
 from ipfn_fast.outliers import keep_mask
 
@@ -303,12 +303,14 @@ def default_batch_size(device: torch.device, patch_size: int) -> int:
 def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                    batch_size: int | None = None, device: torch.device | str = "cpu",
                    progress: bool = False, cpu_workers: int | None = None,
-                   autocast_dtype: torch.dtype = torch.float32) -> np.ndarray:
+                   autocast_dtype: torch.dtype = torch.float32,
+                   noise: float | None = None) -> np.ndarray:
     """Run the network on every patch; returns filtered members in unit-sphere coordinates.
 
     Each patch is translated so its seed is the origin, scaled to the model's
     ``config.patch_radius`` (when it has one), turned into its principal frame (when
-    ``config.frame`` is ``"pca"``), filtered, and mapped back.
+    ``config.frame`` is ``"pca"``), filtered, and mapped back. A noise-conditioned network
+    (``config.noise_input``) is given ``noise`` per patch, scaled with the patch.
 
     On the CPU the fused network runs batches in ``cpu_workers`` threads with one torch
     thread each, instead of splitting every op over all cores: an EdgeConv forward is
@@ -335,6 +337,8 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         cpu_workers: CPU threads for the fused network (None: ``torch.get_num_threads()``).
         autocast_dtype: for the plain module only (the fused network carries its own
             precision, :meth:`FastIterativePFN.with_precision`): run it under autocast.
+        noise: the cloud's noise std in the units of ``unit``; required for a
+            noise-conditioned network, refused for any other.
 
     Returns:
         ``(R, P, 3)`` float32 filtered patch members (seed added back).
@@ -348,6 +352,13 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
     k = network.config.k
     radius = network.config.patch_radius
     frame = network.config.frame
+    if network.config.noise_input != (noise is not None):
+        raise ValueError("noise must be given for a noise-conditioned network "
+                         "(config.noise_input) and only for one")
+    if noise is not None and not (math.isfinite(noise) and noise >= 0):
+        raise ValueError(f"noise must be a finite std >= 0, got {noise!r}")
+    if noise is not None:  # (capped at the top of what the network was trained to be told)
+        noise = told_noise(network.config, noise)
     out = torch.empty((num_patches, size, 3), dtype=torch.float32, device=device)
     starts = range(0, num_patches, batch_size)
     workers = max(1, int(cpu_workers or torch.get_num_threads()))
@@ -362,10 +373,14 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
         stop = min(num_patches, start + batch_size)
         seeds_xyz = unit[plan.seeds[start:stop]]
         rel = unit[plan.indices[start:stop]] - seeds_xyz[:, None, :]
+        stds = None if noise is None else np.full(stop - start, noise, dtype=np.float32)
         if radius is not None:
             # The network sees every patch at the radius it was trained on.
             scales = patch_scales(plan.sq_dists[start:stop], radius)
             rel /= scales[:, None, None]
+            if stds is not None:  # ... and its noise in the same units
+                stds = stds / scales.astype(np.float32)
+        stds = None if stds is None else torch.from_numpy(stds)
         frames = None
         if frame == "pca":
             # The network sees every patch in its principal frame (normal along z) ...
@@ -381,11 +396,13 @@ def filter_patches(network: torch.nn.Module, unit: np.ndarray, plan: PatchPlan,
                 if device.type == "cuda":
                     patches = patches.pin_memory().to(device, non_blocking=True)
                     first = first.pin_memory().to(device, non_blocking=True)
-                filtered = network(patches, first_index=first)
+                filtered = network(patches, first_index=first,
+                                   noise=None if stds is None else stds.to(device))
             else:
                 with torch.autocast(device.type, dtype=autocast_dtype,
                                     enabled=autocast_dtype != torch.float32):
-                    filtered = network(patches.to(device)).float()
+                    filtered = network(patches.to(device),
+                                       noise=None if stds is None else stds.to(device)).float()
             if frames is not None:  # ... and its output is turned back.
                 filtered = torch.matmul(filtered.float(), torch.from_numpy(frames).to(device).transpose(1, 2))
             if radius is not None:
@@ -711,12 +728,13 @@ def coherence_revert(before: np.ndarray, after: np.ndarray, k: int = COHERENCE_K
 def _denoise_unit(network: torch.nn.Module, unit: np.ndarray, *, patch_size: int, seed_k: float,
                   stitching: bool, weight_support: float, device: torch.device,
                   batch_size: int | None, num_threads: int, progress: bool,
-                  dtype: torch.dtype) -> np.ndarray:
-    """One external iteration on unit-sphere points: ``(N, 3)`` float32 -> ``(N, 3)``."""
+                  dtype: torch.dtype, noise: float | None = None) -> np.ndarray:
+    """One external iteration on unit-sphere points: ``(N, 3)`` float32 -> ``(N, 3)``;
+    ``noise`` (the std in those units) for a noise-conditioned network."""
     plan = plan_patches(unit, patch_size, seed_k, num_threads)
     values = filter_patches(network, unit, plan, batch_size, device, progress,
                             cpu_workers=num_threads if num_threads > 0 else None,
-                            autocast_dtype=dtype)
+                            autocast_dtype=dtype, noise=noise)
     if stitching:
         weights = patch_weights_for(plan, weight_support, num_threads)
         return stitch_patches(plan, weights, values, unit.shape[0], num_threads)
@@ -815,10 +833,18 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
             if shape_test:
                 share = share * kurtosis_weights(unit, num_threads, neighbours)[:, None]
             step_cap = max_move * share
+        conditioning = None
+        if network.config.noise_input:
+            # A noise-conditioned network is told the noise of what it filters: the reading
+            # on the first pass, the residual's on later ones (read as _repeat_test reads it).
+            conditioning = relative * first_norm.scale / norm.scale
+            if it > 0:
+                conditioning = _residual_noise(unit, num_threads)
         filtered = _denoise_unit(network, unit, patch_size=int(patch_size), seed_k=seed_k,
                                  stitching=stitching, weight_support=float(weight_support),
                                  device=device, batch_size=batch_size,
-                                 num_threads=num_threads, progress=progress, dtype=net_dtype)
+                                 num_threads=num_threads, progress=progress, dtype=net_dtype,
+                                 noise=conditioning)
         if project and stitching:
             filtered = project_on_normals(unit, filtered, num_threads=num_threads)
         moved = norm.restore(filtered)
@@ -832,6 +858,16 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     return work, relative, revert
 
 
+def _residual_noise(points: np.ndarray, num_threads: int) -> float:
+    """The noise std left in a filtered output ``(M, 3)``, in its units: the estimate
+    without the structure tests (a filtered output is smooth: they would read it as clean),
+    on ``RESIDUAL_QUERIES`` queries."""
+    from ipfn_fast.noise import estimate_noise
+
+    return float(estimate_noise(points, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
+                                structure_tests=False) * unit_sphere(points).scale)
+
+
 def _repeat_test(work: np.ndarray, level: float, normalization: Normalization | None,
                  num_threads: int) -> tuple[float, Normalization] | None:
     """``niters="auto"``'s test after a pass of the policy: the output ``work`` (``(M, 3)``
@@ -842,12 +878,8 @@ def _repeat_test(work: np.ndarray, level: float, normalization: Normalization | 
     normalisation of that pass)``, or None for no pass."""
     if not level < AUTO_REPEAT_INPUT_BELOW:
         return None
-    from ipfn_fast.noise import estimate_noise
-
     # The residual in input units, and relative to the scale the network sees.
-    # (A filtered output is smooth: the structure tests would read it as clean.)
-    residual = (estimate_noise(work, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
-                               structure_tests=False) * unit_sphere(work).scale)
+    residual = _residual_noise(work, num_threads)
     norm = normalization or network_normalization(work, num_threads=num_threads)
     relative = residual / norm.scale
     if AUTO_REPEAT_ABOVE < relative < AUTO_REPEAT_BELOW and relative < AUTO_REPEAT_SHARE * level:
@@ -952,7 +984,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             0.011 % of the radius, at 0.25 % noise the mean CD is 0.85x the input's
             (Poisson-disk; guard off: 2.7-4.2x).
         noise: the cloud's noise std in the units of the points (e.g. a sensor's
-            specification), instead of the estimate, for ``guard``. A tiled run
+            specification), instead of the estimate, for ``guard`` and for a
+            noise-conditioned network (``config.noise_input``, which is told the noise of
+            each pass; without ``noise`` the estimate is read for it). A tiled run
             (:func:`ipfn_fast.denoise_file`) passes one estimate for the whole cloud, so that
             neither the cap nor the choice of weights depends on the tiling.
         normalization: None (each iteration normalises the cloud by
@@ -980,8 +1014,6 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                                   and not isinstance(noise, bool) and math.isfinite(noise)
                                   and noise > 0):
         raise ValueError(f"noise must be None or a positive number, got {noise!r}")
-    if noise is not None and guard is None:
-        raise ValueError("noise is the guard's reference: pass guard='auto' or guard=c")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, "
                          f"got {precision!r}")
@@ -1008,6 +1040,9 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
     if pts64.ndim != 2 or pts64.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts64.shape}")
     network = resolve_model(model, fast=fast)
+    if noise is not None and guard is None and not network.config.noise_input:
+        raise ValueError("noise is the guard's reference (or a noise-conditioned network's "
+                         "input): pass guard='auto' or guard=c")
     k = network.config.k
     if not isinstance(patch_size, (int, np.integer)) or patch_size < k + 1:
         raise ValueError(f"patch_size must be an integer >= k + 1 = {k + 1} (the model's graphs "
@@ -1039,8 +1074,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
         batch_size=batch_size, num_threads=num_threads, progress=progress,
         precision=precision, fast=fast)
     # The noise level first, once, for the policy (it also decides whether both sides of
-    # the low-noise threshold run) and for a cap of guard=c.
-    if noise is None and (policy or guard not in (None, "auto")):
+    # the low-noise threshold run), for a cap of guard=c and for a noise-conditioned network.
+    if noise is None and (policy or guard not in (None, "auto") or network.config.noise_input):
         from ipfn_fast.noise import estimate_noise
 
         noise = estimate_noise(work) * unit_sphere(work).scale

@@ -691,10 +691,14 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         radius = manifest.get("patch_radius")
     else:
         # The noise level decides the guard's cap and, for the shipped weights' default
-        # policy (guard "auto"), the weights and the projection: one estimate for all tiles.
+        # policy (guard "auto"), the weights and the projection, and it is a
+        # noise-conditioned network's input: one estimate for all tiles.
+        from ipfn_fast.pipeline import resolve_model
+
         guard = options.get("guard", "auto")
-        want_noise = (options.get("noise") is None and guard is not None
-                      and (guard != "auto" or options.get("model") is None))
+        conditioned = resolve_model(options.get("model")).config.noise_input
+        want_noise = options.get("noise") is None and (conditioned or (
+            guard is not None and (guard != "auto" or options.get("model") is None)))
         layout, finite_count, halo_share, center, noise, radius = _plan(
             stream, int(tile_points), patch_size, niters, int(options.get("num_threads", -1)),
             want_noise)

@@ -41,6 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from ipfn_fast.nn.layers import DynamicEdgeConv, knn_graph
+from ipfn_fast.nn.model import check_noise_argument
 
 __all__ = ["FastIterativePFN", "FusedEdgeConv", "fast_graph", "fold_batch_norm", "fused_edge_kernel"]
 
@@ -299,9 +300,12 @@ class FastIterationModule(nn.Module):
         self.last_conv = FusedEdgeConv(module.last_conv, chunk_bytes)
         # A few small Linears: not worth rewriting. Copied so the fast model is a snapshot.
         self.decoder = copy.deepcopy(module.decoder).requires_grad_(False)
+        # The noise conditioning (float32 whatever the copy's precision: two (2, F) maps).
+        film = getattr(module, "noise_film", None)
+        self.noise_film = None if film is None else copy.deepcopy(film).requires_grad_(False)
 
     def forward(self, x: Tensor, graph_fn: GraphFn = fast_graph,
-                first_index: Tensor | None = None) -> Tensor:
+                first_index: Tensor | None = None, noise: Tensor | None = None) -> Tensor:
         # In a reduced-precision copy (FastIterativePFN.with_precision) the first layer keeps
         # float32 weights and sees float32 coordinates; every later layer and the decoder run
         # in the copy's dtype. The displacement comes back in the dtype of x.
@@ -314,6 +318,8 @@ class FastIterationModule(nn.Module):
             features.append(h)
         concat = torch.cat(features, dim=-1)
         embedding = self.last_conv(concat, graph_fn(features[-1], self.last_conv.k))
+        if self.noise_film is not None:
+            embedding = self.noise_film(embedding, noise)
         return self.decoder(embedding).to(x.dtype)
 
 
@@ -367,7 +373,8 @@ class FastIterativePFN(nn.Module):
 
     @torch.inference_mode()
     def forward(self, x: Tensor, return_all: bool = False,
-                first_index: Tensor | None = None, graph_fn: GraphFn = fast_graph):
+                first_index: Tensor | None = None, graph_fn: GraphFn = fast_graph,
+                noise: Tensor | None = None):
         """Filter patches.
 
         Args:
@@ -377,12 +384,16 @@ class FastIterativePFN(nn.Module):
                 ``batched_knn``), used by the first layer of the first module only.
             graph_fn: ``(features (B, N, F), k) -> (B, N, k)`` graph builder
                 (default :func:`fast_graph`; pass :func:`knn_graph` for the reference's).
+            noise: ``(B,)`` the patches' noise stds in network units, for a
+                noise-conditioned network (``config.noise_input``) only.
         """
         if x.dim() != 3 or x.shape[-1] != 3:
             raise ValueError(f"expected patches of shape (B, N, 3), got {tuple(x.shape)}")
+        check_noise_argument(self.config, noise)
         outputs = []
         for t, module in enumerate(self.iteration_modules):
-            x = x + module(x, graph_fn=graph_fn, first_index=first_index if t == 0 else None)
+            x = x + module(x, graph_fn=graph_fn, first_index=first_index if t == 0 else None,
+                           noise=noise)
             outputs.append(x)
         return outputs if return_all else x
 

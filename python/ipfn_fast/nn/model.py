@@ -14,7 +14,8 @@ from torch import Tensor, nn
 from ipfn_fast.geometry import FRAMES, PATCH_RADIUS
 from ipfn_fast.nn.layers import DynamicEdgeConv
 
-__all__ = ["PRESETS", "IterationModule", "IterativePFN", "ModelConfig", "config_from_preset"]
+__all__ = ["NOISE_REFERENCE", "PRESETS", "IterationModule", "IterativePFN", "ModelConfig",
+           "NoiseFiLM", "config_from_preset", "noise_features", "told_noise"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,20 @@ class ModelConfig:
             (:func:`ipfn_fast.geometry.patch_frames`: the largest spread along x, the
             normal along z), and the network's output turned back, so that its input
             and output do not depend on the cloud's orientation.
+        noise_input: whether every IterationModule also takes the noise std of its patch
+            (network units, one number per patch): its embedding is then scaled and
+            shifted per channel by linear functions of :func:`noise_features`
+            (:class:`NoiseFiLM`, zero at the start, so that it starts as the network
+            without it). :func:`ipfn_fast.denoise` passes the cloud's estimated noise
+            (:func:`ipfn_fast.noise.estimate_noise`, or ``noise=``); training passes the
+            same estimate read on each noisy training cloud. False: the paper's network,
+            which must infer the noise level from the patch alone.
+        noise_input_max: with ``noise_input``, the most noise the network is told, as a
+            fraction of the radius its cloud is normalised to (before any per-patch scaling):
+            a larger reading is told as this one (:func:`told_noise`). ``ipfn-fast train --noise-input`` sets
+            it to the top of the run's training noise, since the conditioning's linear maps
+            would extrapolate beyond the levels it was trained on (where the estimate reads
+            structure as noise, e.g. many small parts, it reads 2x the truth). None: no cap.
     """
 
     num_modules: int = 4
@@ -52,6 +67,8 @@ class ModelConfig:
     preset: str = "custom"
     patch_radius: float | None = None
     frame: str = "none"
+    noise_input: bool = False
+    noise_input_max: float | None = None
 
     def __post_init__(self) -> None:
         if self.num_modules < 1:
@@ -67,6 +84,12 @@ class ModelConfig:
             raise ValueError(f"patch_radius must be None or a positive number, got {self.patch_radius!r}")
         if self.frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
+        if not isinstance(self.noise_input, bool):
+            raise ValueError(f"noise_input must be True or False, got {self.noise_input!r}")  # noqa: TRY004 - every bad argument is a ValueError
+        if self.noise_input_max is not None and not (
+                isinstance(self.noise_input_max, (int, float)) and self.noise_input_max > 0):
+            raise ValueError(f"noise_input_max must be None or a positive number, got "
+                             f"{self.noise_input_max!r}")
         # JSON round trips give lists: keep the dataclass hashable and comparable.
         object.__setattr__(self, "encoder_widths", tuple(int(w) for w in self.encoder_widths))
         object.__setattr__(self, "decoder_widths", tuple(int(w) for w in self.decoder_widths))
@@ -123,6 +146,64 @@ def config_from_preset(name: str, **overrides) -> ModelConfig:
     return ModelConfig(**base)
 
 
+#: The noise std (network units: a fraction of the unit-sphere radius, or of the patch
+#: radius for scaled patches) :func:`noise_features` measures against: about the middle of
+#: the training noise (0.5-2 %).
+NOISE_REFERENCE = 0.01
+#: ... and the floor under the ratio in its logarithm, so that a clean patch (noise 0) maps
+#: to a finite feature, log(0.05) = -3.0, next to a just noisy one (0.05 %: -2.3).
+NOISE_FLOOR = 0.05
+
+
+def told_noise(config: ModelConfig, noise: float) -> float:
+    """The noise std a noise-conditioned network is told for a cloud whose noise reads
+    ``noise`` (a fraction of the radius the cloud is normalised to): at most
+    ``config.noise_input_max``. Inference (``pipeline.filter_patches``) and training
+    (``train.data.PatchSampler``) both tell it this."""
+    cap = config.noise_input_max
+    return float(noise) if cap is None else min(float(noise), float(cap))
+
+
+def noise_features(noise: Tensor) -> Tensor:
+    """What a noise-conditioned module sees of its patch's noise std: ``(B,)`` noise stds
+    in network units -> ``(B, 2)`` float32 ``[log(r + NOISE_FLOOR), r]`` with ``r = noise /
+    NOISE_REFERENCE`` (the log separates the low levels, the ratio the high ones)."""
+    r = noise.float().clamp_min(0.0) / NOISE_REFERENCE
+    return torch.stack([torch.log(r + NOISE_FLOOR), r], dim=-1)
+
+
+class NoiseFiLM(nn.Module):
+    r"""Noise conditioning of an embedding: :math:`e \odot (1 + \phi S) + \phi H`, with
+    :math:`\phi` = :func:`noise_features` of the patch's noise std and ``S``, ``H`` learnt
+    ``(2, F)`` matrices, both zero at the start (the identity: a network that gains this
+    starts as the one without it; no random draw either, so the rest of the network's
+    initialisation is that of the network without it).
+
+    Shapes:
+        - embedding: ``(B, N, F)``; noise: ``(B,)``; output: ``(B, N, F)`` in the
+          embedding's dtype (the features are float32 and cast)
+    """
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.scale = nn.Parameter(torch.zeros(2, width))
+        self.shift = nn.Parameter(torch.zeros(2, width))
+
+    def reset_parameters(self) -> None:
+        with torch.no_grad():
+            self.scale.zero_()
+            self.shift.zero_()
+
+    def forward(self, embedding: Tensor, noise: Tensor) -> Tensor:
+        if noise.shape != embedding.shape[:1]:
+            raise ValueError(f"noise must have shape ({embedding.shape[0]},): one std per "
+                             f"patch, got {tuple(noise.shape)}")
+        phi = noise_features(noise.to(embedding.device))
+        gain = (1.0 + phi @ self.scale.float()).to(embedding.dtype)
+        bias = (phi @ self.shift.float()).to(embedding.dtype)
+        return embedding * gain[:, None, :] + bias[:, None, :]
+
+
 class IterationModule(nn.Module):
     r"""One filtering iteration: :math:`d^{(t)} = \mathrm{Dec}(\mathrm{Enc}(x^{(t-1)}))`.
 
@@ -136,6 +217,7 @@ class IterationModule(nn.Module):
 
     Shapes:
         - input: ``(B, N, 3)`` patch coordinates (centred on the patch seed, unit-sphere units)
+        - noise (``config.noise_input`` only): ``(B,)`` the patches' noise stds
         - output: ``(B, N, 3)`` displacement of every point
     """
 
@@ -152,13 +234,16 @@ class IterationModule(nn.Module):
             layers += [nn.Linear(sizes[i], sizes[i + 1], bias=(i > 0)), nn.ReLU()]
         layers += [nn.Linear(sizes[-1], 3), nn.Tanh()]
         self.decoder = nn.Sequential(*layers)
+        # Built last and drawing no random numbers: the layers above are initialised as in
+        # a network without it.
+        self.noise_film = NoiseFiLM(config.embed_dim) if config.noise_input else None
 
     def reset_parameters(self) -> None:
         for module in self.modules():
             if module is not self and hasattr(module, "reset_parameters"):
                 module.reset_parameters()
 
-    def forward(self, x: Tensor, reference: bool = False) -> Tensor:
+    def forward(self, x: Tensor, reference: bool = False, noise: Tensor | None = None) -> Tensor:
         features = []
         h = x
         for conv in self.convs:
@@ -167,7 +252,20 @@ class IterationModule(nn.Module):
         concat = torch.cat(features, dim=-1)
         last = self.last_conv.forward_reference if reference else self.last_conv
         embedding = last(concat, graph_features=features[-1])
+        if self.noise_film is not None:
+            embedding = self.noise_film(embedding, noise)
         return self.decoder(embedding)
+
+
+def check_noise_argument(config: ModelConfig, noise: Tensor | None) -> None:
+    """A noise-conditioned network needs ``noise``; any other refuses it (it would be
+    ignored silently)."""
+    if config.noise_input and noise is None:
+        raise ValueError("this network is noise-conditioned (config.noise_input): pass "
+                         "noise, a (B,) tensor of the patches' noise stds")
+    if not config.noise_input and noise is not None:
+        raise ValueError("noise was given but this network does not take it "
+                         "(config.noise_input is False)")
 
 
 class IterativePFN(nn.Module):
@@ -182,6 +280,8 @@ class IterativePFN(nn.Module):
 
     Shapes:
         - input: ``(B, N, 3)`` noisy patches, centred on their seeds
+        - noise: ``(B,)`` their noise stds in network units, required where
+          ``config.noise_input`` (every module sees the same std) and refused otherwise
         - output: ``(B, N, 3)`` filtered patches, or with ``return_all=True`` a list of the
           T intermediate patches :math:`x^{(1)}, ..., x^{(T)}`
     """
@@ -199,12 +299,14 @@ class IterativePFN(nn.Module):
             if module is not self and hasattr(module, "reset_parameters"):
                 module.reset_parameters()
 
-    def forward(self, x: Tensor, return_all: bool = False, reference: bool = False):
+    def forward(self, x: Tensor, return_all: bool = False, reference: bool = False,
+                noise: Tensor | None = None):
         if x.dim() != 3 or x.shape[-1] != 3:
             raise ValueError(f"expected patches of shape (B, N, 3), got {tuple(x.shape)}")
+        check_noise_argument(self.config, noise)
         outputs = []
         for module in self.iteration_modules:
-            x = x + module(x, reference=reference)
+            x = x + module(x, reference=reference, noise=noise)
             outputs.append(x)
         return outputs if return_all else x
 

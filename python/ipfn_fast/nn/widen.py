@@ -42,6 +42,9 @@ def can_widen(source: ModelConfig, target: ModelConfig) -> str | None:
             return f"{name}: {new} narrower than {old}"
     if target.embed_dim < source.embed_dim:
         return f"embed_dim {target.embed_dim} narrower than {source.embed_dim}"
+    if source.noise_input:
+        # (its noise maps would need the embedding's channel map: not written)
+        return "widening a noise-conditioned network (noise_input) is not supported"
     return None
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -30,6 +31,13 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--frame", default=None, choices=FRAMES,
                         help="override the patch frame: 'pca' turns every patch into its "
                              "principal frame (normal along z) before the network sees it")
+    parser.add_argument("--noise-input", action="store_true",
+                        help="a noise-conditioned network: every module also sees the "
+                             "cloud's estimated noise std (estimate_noise, as denoise reads "
+                             "it; read on each training cloud)")
+    parser.add_argument("--noise-lr-factor", type=float, default=1.0,
+                        help="with --noise-input: the conditioning's learning rate is --lr "
+                             "times this (above 1 to add it to trained weights)")
     parser.add_argument("--frame-spin", action="store_true",
                         help="with --frame pca: turn each training patch by a random angle "
                              "about its normal (and half the time upside down)")
@@ -145,6 +153,16 @@ def _noise_options(args: argparse.Namespace) -> dict:
     return out
 
 
+def _noise_top(args: argparse.Namespace) -> float:
+    """The top of the run's training noise (``--sigma-range``'s, else the default's), in
+    the units of the training patches: what a noise-conditioned network is told at most."""
+    from ipfn_fast.train.config import TrainConfig
+
+    if args.sigma_range is not None:
+        return float(_range(args.sigma_range, "--sigma-range")[1])
+    return float(TrainConfig().sigma_range[1])
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     """Build the banks and the trainer from parsed arguments, train, export.
 
@@ -189,7 +207,16 @@ def run_from_args(args: argparse.Namespace) -> int:
                              f"got {args.patch_radius!r}") from None
     if args.frame is not None:
         overrides["frame"] = args.frame
+    if args.noise_input:
+        # (told at most the top of the training noise: see ModelConfig.noise_input_max)
+        overrides["noise_input"] = True
+        overrides["noise_input_max"] = _noise_top(args)
     model_config = config_from_preset(args.preset, **overrides)
+    if not (args.noise_lr_factor > 0 and math.isfinite(args.noise_lr_factor)):
+        raise ValueError(f"--noise-lr-factor must be a positive number, got {args.noise_lr_factor}")
+    if args.noise_lr_factor != 1.0 and not model_config.noise_input:
+        raise ValueError("--noise-lr-factor sets the noise conditioning's learning rate: it "
+                         "needs --noise-input")
     if args.frame_spin and model_config.frame != "pca":
         raise ValueError("--frame-spin turns patches about their principal frame's normal: "
                          "it needs --frame pca")
@@ -208,6 +235,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                                val_points=args.val_points, seed=args.seed,
                                snapshot_every=args.snapshot_every,
                                frame_spin=args.frame_spin,
+                               noise_lr_factor=args.noise_lr_factor,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})
     noise_options = _noise_options(args)
     if noise_options:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 __all__ = ["PRECISIONS", "SAMPLINGS", "TrainConfig", "parse_settings"]
@@ -48,6 +49,10 @@ class TrainConfig:
         patch_size: P, points of a noisy training patch; the clean patch has 1.2 P.
         batch_size: patches per optimiser step.
         lr: Adam learning rate (paper: 1e-4).
+        noise_lr_factor: the learning rate of a noise-conditioned network's conditioning
+            (``ModelConfig.noise_input``: its :class:`~ipfn_fast.nn.model.NoiseFiLM` maps) is
+            ``lr`` times this. Above 1 where conditioning is added to a trained network: its
+            maps start at zero and must grow while the rest stays near what it was.
         identity_start: zero the last decoder Linear of every module, so the untrained
             network is the identity (d = 0) instead of random tanh displacements of ~0.3.
         sigma_range: Gaussian noise std of the main component, fraction of the unit-sphere
@@ -109,6 +114,7 @@ class TrainConfig:
     patch_size: int = 1000
     batch_size: int = 8
     lr: float = 1e-4
+    noise_lr_factor: float = 1.0
     identity_start: bool = True
     sigma_range: tuple[float, float] = (0.005, 0.03)
     low_sigma_range: tuple[float, float] = (0.0005, 0.005)
@@ -143,6 +149,9 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.noise_lr_factor, (int, float)) and self.noise_lr_factor > 0
+                and math.isfinite(self.noise_lr_factor)):
+            raise ValueError(f"noise_lr_factor must be a positive number, got {self.noise_lr_factor!r}")
         if self.loss not in ("adaptive", "fixed"):
             raise ValueError(f"loss must be 'adaptive' or 'fixed', got {self.loss!r}")
         if self.target not in ("nearest", "plane"):

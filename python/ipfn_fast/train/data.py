@@ -208,6 +208,7 @@ class _Instance:
     noisy: np.ndarray  # (N, 3) float32, augmented clean + noise
     clean: np.ndarray  # (N, 3) float32, augmented clean
     sigma0: float  # noise std in the instance's units (already multiplied by its scale)
+    read: float | None  # ... as estimate_noise reads it on `noisy` (noise-conditioned runs)
     noisy_tree: ops.KDTree
     clean_tree: ops.KDTree
 
@@ -258,15 +259,24 @@ class PatchSampler:
     noisy patch's radius exactly as :func:`ipfn_fast.pipeline.filter_patches` scales
     patches at inference (:func:`ipfn_fast.geometry.patch_scales`); with ``frame="pca"``
     each pair is turned into the noisy patch's principal frame, as there
-    (:func:`ipfn_fast.geometry.patch_frames`).
+    (:func:`ipfn_fast.geometry.patch_frames`). With ``read_noise`` every noisy instance's
+    noise is also read as :func:`ipfn_fast.denoise` reads a cloud's
+    (:func:`ipfn_fast.noise.estimate_noise`), for a noise-conditioned network
+    (``ModelConfig.noise_input``): it learns from the estimate it will be given, with the
+    estimate's errors, not from the true std, and capped at ``read_noise_max`` as inference
+    caps it (:func:`ipfn_fast.nn.model.told_noise`). (The reading draws nothing from the
+    stream.)
     """
 
     def __init__(self, bank: CloudBank, config: TrainConfig,
-                 patch_radius: float | None = PATCH_RADIUS, frame: str = "none"):
+                 patch_radius: float | None = PATCH_RADIUS, frame: str = "none",
+                 read_noise: bool = False, read_noise_max: float | None = None):
         self.bank = bank
         self.config = config
         self.patch_radius = patch_radius
         self.frame = frame
+        self.read_noise = read_noise
+        self.read_noise_max = read_noise_max
         self._instances: dict[int, tuple[int, _Instance]] = {}
         self._density: dict[tuple[str, bool, int], float] = {}
         weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
@@ -301,7 +311,15 @@ class PatchSampler:
         sigma0 = draw_sigma(rng, cfg) * scale
         noisy = add_training_noise(clean, sigma0, rng, cfg.range_noise_share)
         clean32, noisy32 = clean.astype(np.float32), noisy.astype(np.float32)
-        inst = _Instance(noisy32, clean32, float(sigma0), ops.KDTree(noisy32), ops.KDTree(clean32))
+        read = None
+        if self.read_noise:  # in the instance's units, as denoise reads it in the input's
+            from ipfn_fast.noise import estimate_noise
+
+            read = float(estimate_noise(noisy32) * unit_sphere(noisy32).scale)
+            if self.read_noise_max is not None:  # (the instance's units are the network's)
+                read = min(read, self.read_noise_max)
+        inst = _Instance(noisy32, clean32, float(sigma0), read, ops.KDTree(noisy32),
+                         ops.KDTree(clean32))
         self._instances[stream] = (instance_id, inst)
         return inst
 
@@ -315,9 +333,10 @@ class PatchSampler:
         return self._density[key]
 
     def patch(self, index: int):
-        """Patch pair number ``index``: ``(noisy (P,3), clean (1.2P,3), weights (P,), sigma0)``,
-        both centred on the seed (a noisy point) and in network units, weights summing to 1,
-        sigma0 the noise std in network units."""
+        """Patch pair number ``index``: ``(noisy (P,3), clean (1.2P,3), weights (P,), sigma0,
+        read)``, both centred on the seed (a noisy point) and in network units, weights
+        summing to 1, sigma0 the noise std in network units, read its instance's estimated
+        noise std in network units (None without ``read_noise``)."""
         from ipfn_fast.ops import patch_weights
 
         cfg = self.config
@@ -336,10 +355,11 @@ class PatchSampler:
         # The same Gaussian weights as stitching (r_s = r / 3), normalised to sum 1.
         weights = patch_weights(sq).astype(np.float64)[0]
         weights /= weights.sum()
-        sigma0 = inst.sigma0
+        sigma0, read = inst.sigma0, inst.read
         if self.patch_radius is not None:
             s = float(patch_scales(sq, self.patch_radius)[0])
             noisy, clean, sigma0 = noisy / s, clean / s, sigma0 / s
+            read = None if read is None else read / s
         if self.frame == "pca":
             # Both turned by the noisy patch's frame, as filter_patches turns it.
             rot = patch_frames(noisy[None])[0].astype(np.float64)
@@ -352,11 +372,12 @@ class PatchSampler:
                 rot = rot @ spin
             rot = rot.astype(noisy.dtype)
             noisy, clean = noisy @ rot, clean @ rot
-        return noisy, clean, weights.astype(np.float32), sigma0
+        return noisy, clean, weights.astype(np.float32), sigma0, read
 
     def batch(self, step: int):
         """Batch of step ``step`` as torch tensors: noisy (B,P,3), clean (B,1.2P,3),
-        weights (B,P), sigma0 (B,) float64 numpy."""
+        weights (B,P); sigma0 (B,) float64 numpy; read (B,) float32 tensor of the read noise
+        stds (None without ``read_noise``)."""
         import torch
 
         b = self.config.batch_size
@@ -365,4 +386,6 @@ class PatchSampler:
         clean = torch.from_numpy(np.stack([it[1] for it in items]).astype(np.float32))
         weights = torch.from_numpy(np.stack([it[2] for it in items]))
         sigma0 = np.array([it[3] for it in items])
-        return noisy, clean, weights, sigma0
+        read = (torch.tensor([it[4] for it in items], dtype=torch.float32)
+                if self.read_noise else None)
+        return noisy, clean, weights, sigma0, read

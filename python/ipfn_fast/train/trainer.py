@@ -10,6 +10,7 @@ import os
 import signal
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,21 @@ def _is_glibc() -> bool:
     return platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 
+def _parameter_groups(model: torch.nn.Module, config: TrainConfig) -> list[dict]:
+    """Adam's parameter groups: the network, and a noise-conditioned network's conditioning
+    (its ``noise_film`` maps) at ``lr`` times ``config.noise_lr_factor`` (kept in the group as
+    ``lr_factor``, for :meth:`Trainer.set_lr`). One group where there is no conditioning
+    or no factor, so such runs keep the optimiser state's layout they were saved with."""
+    named = list(model.named_parameters())
+    film = [p for n, p in named if ".noise_film." in n]
+    rest = [p for n, p in named if ".noise_film." not in n]
+    factor = float(config.noise_lr_factor)
+    if not film or factor == 1.0:  # (in the model's order: the state's layout)
+        return [{"params": [p for _, p in named]}]
+    return [{"params": rest, "lr_factor": 1.0},
+            {"params": film, "lr": config.lr * factor, "lr_factor": factor}]
+
+
 def recalibrate_norm(model: torch.nn.Module, sampler: PatchSampler, batches: int,
                      autocast=contextlib.nullcontext, device=None) -> None:
     """Precise BatchNorm: set every BatchNorm's running mean and variance to the plain
@@ -123,8 +139,10 @@ def recalibrate_norm(model: torch.nn.Module, sampler: PatchSampler, batches: int
     try:
         with torch.no_grad(), autocast():
             for i in range(batches):
-                noisy = sampler.batch(NORM_BATCH_BASE + i * stride)[0]
-                model(noisy.to(device) if device is not None else noisy)
+                noisy, *_, read = sampler.batch(NORM_BATCH_BASE + i * stride)
+                if device is not None:
+                    noisy, read = noisy.to(device), None if read is None else read.to(device)
+                model(noisy, noise=read)
     finally:
         for m, momentum in zip(norms, momenta):
             m.momentum = momentum
@@ -209,12 +227,14 @@ class Trainer:
                     last.weight.zero_()
                     last.bias.zero_()
         self.model.to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=train_config.lr)
+        self.optimizer = torch.optim.Adam(_parameter_groups(self.model, train_config),
+                                          lr=train_config.lr)
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, mode="min", factor=train_config.plateau_factor,
             patience=train_config.plateau_patience, min_lr=train_config.min_lr)
         self.sampler = PatchSampler(bank, train_config, model_config.patch_radius,
-                                    model_config.frame)
+                                    model_config.frame, model_config.noise_input,
+                                    model_config.noise_input_max)
         self.val_banks = val_banks or {}
         self.step = 0
         self.train_seconds = 0.0
@@ -246,10 +266,12 @@ class Trainer:
             for module in self.model.modules():
                 if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
                     module.eval()
-        noisy, clean, weights, sigma0 = self.sampler.batch(self.step)
+        noisy, clean, weights, sigma0, read = self.sampler.batch(self.step)
         noisy, clean, weights = (t.to(self.device, non_blocking=True) for t in (noisy, clean, weights))
+        if read is not None:  # a noise-conditioned network sees the estimate, as at inference
+            read = read.to(self.device)
         with self._autocast():
-            outputs = self.model(noisy, return_all=True)
+            outputs = self.model(noisy, return_all=True, noise=read)
         rng = rng_for(self.config.seed, RNG_TARGET, self.step)
         balance = (noise_balance(sigma0, self.config.balance_floor)
                    if self.config.loss_balance == "noise" else None)
@@ -286,7 +308,9 @@ class Trainer:
                 if self._norm_sampler is None:
                     self._norm_sampler = PatchSampler(self.sampler.bank, self.config,
                                                       self.model_config.patch_radius,
-                                                      self.model_config.frame)
+                                                      self.model_config.frame,
+                                                      self.model_config.noise_input,
+                                                      self.model_config.noise_input_max)
                 recalibrate_norm(self.model, self._norm_sampler, self.config.norm_batches,
                                  self._autocast, self.device)
             self.model.eval()
@@ -349,7 +373,10 @@ class Trainer:
         if meta.get("optimizer") is None:
             raise ValueError(f"{path} is a model-only snapshot; it cannot resume a run")
         saved_config = ModelConfig.from_dict(meta["model_config"])
-        if saved_config != self.model_config:
+        # The cap on the noise told (noise_input_max) is no weight: a resumed run takes this
+        # run's (the command line's), as it takes its train config.
+        if replace(saved_config, noise_input_max=None) != replace(self.model_config,
+                                                                   noise_input_max=None):
             raise ValueError(f"{path}: checkpoint has model config {saved_config}, "
                              f"not the requested {self.model_config}")
         self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
@@ -370,8 +397,9 @@ class Trainer:
     def init_weights_from(self, weights: str | Path, widen: bool = False) -> None:
         """Start a new run from the weights of a model file (``.safetensors`` of
         :func:`ipfn_fast.save_model` or a checkpoint): a warm start. The architecture must
-        match except for the input scaling (``patch_radius``) and the patch frame
-        (``frame``), which this run's config sets,
+        match except for the input scaling (``patch_radius``), the patch frame (``frame``)
+        and the noise conditioning (``noise_input``: a network without it starts one with it,
+        whose conditioning starts as the identity), which this run's config sets,
         and the graphs' ``k`` (no weight depends on it: the same weights at another k); with
         ``widen`` it may also be narrower (same T, k and layer counts), and the run
         starts from its function in this run's wider architecture
@@ -380,8 +408,6 @@ class Trainer:
         Raises:
             ValueError: the run has already taken steps, or the architectures differ.
         """
-        from dataclasses import replace
-
         from ipfn_fast.nn.widen import can_widen
         from ipfn_fast.nn.widen import widen as widen_model
         from ipfn_fast.weights import load_model
@@ -397,8 +423,12 @@ class Trainer:
             source.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         # The input scaling and the patch frame are this run's to set: a network of another
         # frame is a start that has seen every orientation (training's random rotations).
-        mine = replace(self.model_config, preset="custom", patch_radius=None, frame="none")
-        theirs = replace(source.config, preset="custom", patch_radius=None, frame="none")
+        # So is the noise conditioning: a network without it is the start of one with it (its
+        # maps start at zero, the identity).
+        mine = replace(self.model_config, preset="custom", patch_radius=None, frame="none",
+                       noise_input=False, noise_input_max=None)
+        theirs = replace(source.config, preset="custom", patch_radius=None, frame="none",
+                         noise_input=False, noise_input_max=None)
         note = ""
         if mine != theirs and replace(theirs, k=mine.k) == mine:
             # Only the graphs' k differs: no weight depends on k (every edge shares one
@@ -413,7 +443,14 @@ class Trainer:
                                  f"{self.model_config} ({reason})")
             source = widen_model(source, self.model_config, seed=self.config.seed)
             note = " (widened)"
-        self.model.load_state_dict(source.state_dict())
+        state = source.state_dict()
+        if self.model_config.noise_input and not source.config.noise_input:
+            # The conditioning starts as the identity (its zero maps); kept from this model.
+            state.update({n: t for n, t in self.model.state_dict().items() if ".noise_film." in n})
+        elif source.config.noise_input and not self.model_config.noise_input:
+            raise ValueError(f"{weights}: a noise-conditioned network (noise_input) cannot "
+                             "start a run without the conditioning: its weights rely on it")
+        self.model.load_state_dict(state)
         self.init_from = str(weights) + note
         self._reset_ema()
 
@@ -425,8 +462,8 @@ class Trainer:
         if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
             raise ValueError(f"lr must be a positive number, got {lr!r}")
         for group in self.optimizer.param_groups:
-            group["lr"] = float(lr)
-        self.scheduler._last_lr = [float(lr)] * len(self.optimizer.param_groups)
+            group["lr"] = float(lr) * group.get("lr_factor", 1.0)
+        self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
 
     def export(self, path: str | Path, extra: dict | None = None) -> None:
         """Write the :meth:`evaluation_weights` alone with :func:`ipfn_fast.save_model`."""
