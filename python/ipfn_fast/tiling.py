@@ -696,7 +696,8 @@ def denoise_file(src: str | os.PathLike, dst: str | os.PathLike, *,
         from ipfn_fast.pipeline import resolve_model
 
         guard = options.get("guard", "auto")
-        conditioned = resolve_model(options.get("model")).config.noise_input
+        model = options.get("model")  # (a module carries its config: no copy to fuse)
+        conditioned = (getattr(model, "config", None) or resolve_model(model).config).noise_input
         want_noise = options.get("noise") is None and (conditioned or (
             guard is not None and (guard != "auto" or options.get("model") is None)))
         layout, finite_count, halo_share, center, noise, radius = _plan(
