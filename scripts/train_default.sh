@@ -174,6 +174,16 @@
 # conditioning added (its maps start at zero): runs/v25a (LR=1e-4, --sigma-range
 # 0.005,0.025), v25 (LR=3e-5 --noise-lr-factor 30) and v25b (the same on 27 meshes), with
 #   INIT_FROM=python/ipfn_fast/weights/default.safetensors ... --noise-input (logs only).
+# v0.23: v26 resumed from step 4014 (stopped at 4345, resumed) to 6000 as the control, and
+# v27_noise_inflate forked from v26's step-4345 checkpoint (its best_val reset, so that its
+# best_weights are its own) with the readings told inflated on half the training clouds
+# (the estimate over-reads CAD shapes' pockets and edges), side by side at one thread each:
+#   RUN_DIR=runs/v27_noise_inflate ... (the v26 command) ... --steps 6000 --noise-inflate 0.5,3 \
+#     --export runs/v27_noise_inflate/final_weights.safetensors
+# then v27 from step 6000 with --steps 8000, and beside it v28_noise_inflate_strong, forked
+# from v27's step-6175 checkpoint (best_val reset) with --noise-inflate 0.75,4 (checkpoint of
+# step 8000 committed; resume with RUN_DIR=runs/v28_noise_inflate_strong, --noise-inflate
+# 0.75,4, a higher --steps and the export path changed to its own folder).
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

@@ -297,6 +297,37 @@ def test_noise_conditioned_runs_read_each_clouds_noise_as_denoise_does(tiny_mesh
     assert not all(torch.equal(a[0], b[0]) for a, b in zip(before, after))
 
 
+def test_noise_inflate_tells_a_share_of_the_readings_inflated(tiny_mesh, tmp_path):
+    """``noise_inflate=(share, top)`` multiplies the reading of about ``share`` of the noisy
+    instances by a factor in [1, top] (the same factor for all of an instance's patches),
+    before the cap, and leaves the patches themselves and the other readings as they were;
+    it is refused for a plain network and for bad values."""
+    conditioned = replace(TINY, noise_input=True)
+    plain = _trainer(tiny_mesh, tmp_path / "plain", model=conditioned, sigma_range=(0.01, 0.02))
+    inflated = _trainer(tiny_mesh, tmp_path / "inflated", model=conditioned,
+                        sigma_range=(0.01, 0.02), noise_inflate=(0.5, 3.0))
+    factors = []
+    for index in range(0, 160, 4):  # (patches 4 apart: every instance of stream 0 once)
+        a, b = plain.sampler.patch(index), inflated.sampler.patch(index)
+        for x, y in zip(a[:4], b[:4]):
+            np.testing.assert_array_equal(x, y)
+        factors.append(b[4] / a[4])
+    factors = np.array(factors)
+    assert np.all((factors >= 1 - 1e-6) & (factors <= 3 + 1e-6))
+    assert 0.2 < np.mean(factors > 1 + 1e-6) < 0.8 and factors.max() > 1.5
+    assert np.mean(np.isclose(factors, 1.0, rtol=1e-6)) > 0.2  # the rest told as read
+    # The cap applies to the told value, after the inflation.
+    capped = _trainer(tiny_mesh, tmp_path / "capped", sigma_range=(0.01, 0.02),
+                      model=replace(conditioned, noise_input_max=0.012), noise_inflate=(1.0, 3.0))
+    told = [capped.sampler._instance(0, 2 * k).read for k in range(40)]  # stream 0's
+    assert max(told) == pytest.approx(0.012)
+    with pytest.raises(ValueError, match="read_noise"):
+        _trainer(tiny_mesh, tmp_path / "bad", noise_inflate=(0.5, 3.0))
+    for bad in ((0.5, 0.9), (1.5, 3.0), (0.5, float("inf"))):
+        with pytest.raises(ValueError, match="noise_inflate"):
+            T.TrainConfig(noise_inflate=bad)
+
+
 def _proper_rotation_between(pair, turned_pair) -> np.ndarray:
     """The map from a sampler pair to the same pair turned (fitted on the noisy half),
     asserted to be a proper rotation that turns the clean half alike."""
@@ -396,7 +427,7 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
                      "--clean-share", "0.2", "--range-noise-share", "0.6", "--freeze-norm",
                      "--val-settings", "scanline:0.003,poisson:0.005",
                      "--shell-share", "0.3", "--shell-thickness", "0.02,0.04",
-                     "--frame", "pca", "--noise-input"])
+                     "--frame", "pca", "--noise-input", "--noise-inflate", "0.25,2"])
     assert code == 0
     model_config = read_checkpoint(out / "checkpoint.safetensors")[1]["model_config"]
     assert model_config["frame"] == "pca" and model_config["noise_input"] is True
@@ -410,6 +441,7 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
     assert config.range_noise_share == 0.6 and config.freeze_norm
     assert (config.shell_share, config.shell_thickness) == (0.3, (0.02, 0.04))
     assert config.norm_batches == 0  # --freeze-norm keeps the statistics: no recalibration
+    assert config.noise_inflate == (0.25, 2.0)
     capsys.readouterr()
     for flag, value in (("--sigma-range", "0.01"), ("--val-settings", "poisson"),
                         ("--norm-batches", "-2"), ("--shell-thickness", "0.02")):
@@ -423,6 +455,12 @@ def test_cli_noise_and_validation_flags(tiny_mesh, tmp_path, capsys):
         assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                          *flags]) == 2
         assert "--noise-lr-factor" in capsys.readouterr().err
+    for flags in (["--noise-inflate", "0.5,3"], ["--noise-input", "--noise-inflate", "0.5"],
+                  ["--noise-input", "--noise-inflate", "0.5,0.9"],
+                  ["--noise-input", "--noise-inflate", "1.5,3"]):
+        assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
+                         *flags]) == 2
+        assert "--noise-inflate" in capsys.readouterr().err
     assert cli.main(["train", "--meshes", str(tiny_mesh), "--out", str(tmp_path / "bad"),
                      "--frame-spin"]) == 2
     assert "--frame-spin" in capsys.readouterr().err and not (tmp_path / "bad").exists()

@@ -38,6 +38,10 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--noise-lr-factor", type=float, default=1.0,
                         help="with --noise-input: the conditioning's learning rate is --lr "
                              "times this (above 1 to add it to trained weights)")
+    parser.add_argument("--noise-inflate", default=None, metavar="SHARE,TOP",
+                        help="with --noise-input: tell the noise read on SHARE of the "
+                             "training clouds times a factor log-uniform in [1, TOP] (the "
+                             "network learns not to trust an over-reading)")
     parser.add_argument("--frame-spin", action="store_true",
                         help="with --frame pca: turn each training patch by a random angle "
                              "about its normal (and half the time upside down)")
@@ -217,6 +221,20 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.noise_lr_factor != 1.0 and not model_config.noise_input:
         raise ValueError("--noise-lr-factor sets the noise conditioning's learning rate: it "
                          "needs --noise-input")
+    inflate = (0.0, 1.0)
+    if args.noise_inflate is not None:
+        if not model_config.noise_input:
+            raise ValueError("--noise-inflate inflates the noise a conditioned network is "
+                             "told: it needs --noise-input")
+        try:
+            share, top = (float(v) for v in args.noise_inflate.split(","))
+        except ValueError:
+            raise ValueError(f"--noise-inflate must be SHARE,TOP (e.g. 0.5,3), got "
+                             f"{args.noise_inflate!r}") from None
+        if not (0 <= share <= 1 and math.isfinite(top) and top >= 1):
+            raise ValueError(f"--noise-inflate must be SHARE,TOP with 0 <= SHARE <= 1 and "
+                             f"a finite TOP >= 1, got {args.noise_inflate!r}")
+        inflate = (share, top)
     if args.frame_spin and model_config.frame != "pca":
         raise ValueError("--frame-spin turns patches about their principal frame's normal: "
                          "it needs --frame pca")
@@ -236,6 +254,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                                snapshot_every=args.snapshot_every,
                                frame_spin=args.frame_spin,
                                noise_lr_factor=args.noise_lr_factor,
+                               noise_inflate=inflate,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})
     noise_options = _noise_options(args)
     if noise_options:

@@ -53,6 +53,13 @@ class TrainConfig:
             (``ModelConfig.noise_input``: its :class:`~ipfn_fast.nn.model.NoiseFiLM` maps) is
             ``lr`` times this. Above 1 where conditioning is added to a trained network: its
             maps start at zero and must grow while the rest stays near what it was.
+        noise_inflate: ``(share, top)``: for a noise-conditioned network, the noise read on
+            a ``share`` of the training clouds is told multiplied by a factor log-uniform in
+            ``[1, top]`` (before the cap), so that the network learns not to trust a
+            reading above what the patch shows: the estimate reads pockets, edges and
+            unresolved parts of CAD shapes as noise (1.5-3.2x the truth), and a network that
+            trusts it smooths them away. ``(0, 1)``: none (the data stream is the same
+            either way: the factors have a generator of their own).
         identity_start: zero the last decoder Linear of every module, so the untrained
             network is the identity (d = 0) instead of random tanh displacements of ~0.3.
         sigma_range: Gaussian noise std of the main component, fraction of the unit-sphere
@@ -115,6 +122,7 @@ class TrainConfig:
     batch_size: int = 8
     lr: float = 1e-4
     noise_lr_factor: float = 1.0
+    noise_inflate: tuple[float, float] = (0.0, 1.0)
     identity_start: bool = True
     sigma_range: tuple[float, float] = (0.005, 0.03)
     low_sigma_range: tuple[float, float] = (0.0005, 0.005)
@@ -152,6 +160,11 @@ class TrainConfig:
         if not (isinstance(self.noise_lr_factor, (int, float)) and self.noise_lr_factor > 0
                 and math.isfinite(self.noise_lr_factor)):
             raise ValueError(f"noise_lr_factor must be a positive number, got {self.noise_lr_factor!r}")
+        share, top = (float(v) for v in self.noise_inflate)
+        if not (0 <= share <= 1 and math.isfinite(top) and top >= 1):
+            raise ValueError(f"noise_inflate must be (share, top) with 0 <= share <= 1 and a "
+                             f"finite top >= 1, got {self.noise_inflate!r}")
+        self.noise_inflate = (share, top)
         if self.loss not in ("adaptive", "fixed"):
             raise ValueError(f"loss must be 'adaptive' or 'fixed', got {self.loss!r}")
         if self.target not in ("nearest", "plane"):

@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 # Purposes of the seeded generators: keeps the streams independent of each other.
-RNG_CLOUD, RNG_PATCH, RNG_TARGET, RNG_VAL = 1, 2, 3, 4
+RNG_CLOUD, RNG_PATCH, RNG_TARGET, RNG_VAL, RNG_INFLATE = 1, 2, 3, 4, 5
 
 MESH_SUFFIXES = {".obj", ".off", ".stl", ".ply", ".glb", ".gltf", ".3mf", ".dae"}
 POINT_SUFFIXES = {".xyz", ".txt", ".npy", ".pcd", ".las", ".laz", ".pts"}
@@ -264,8 +264,9 @@ class PatchSampler:
     (:func:`ipfn_fast.noise.estimate_noise`), for a noise-conditioned network
     (``ModelConfig.noise_input``): it learns from the estimate it will be given, with the
     estimate's errors, not from the true std, and capped at ``read_noise_max`` as inference
-    caps it (:func:`ipfn_fast.nn.model.told_noise`). (The reading draws nothing from the
-    stream.)
+    caps it (:func:`ipfn_fast.nn.model.told_noise`); with ``config.noise_inflate`` a share
+    of the readings is told inflated, before the cap. (The reading draws nothing from the
+    stream; the inflation draws from a generator of its own, ``RNG_INFLATE``.)
     """
 
     def __init__(self, bank: CloudBank, config: TrainConfig,
@@ -277,6 +278,9 @@ class PatchSampler:
         self.frame = frame
         self.read_noise = read_noise
         self.read_noise_max = read_noise_max
+        if config.noise_inflate[0] > 0 and not read_noise:
+            raise ValueError("noise_inflate inflates the noise a conditioned network is told: "
+                             "it needs read_noise (a ModelConfig with noise_input)")
         self._instances: dict[int, tuple[int, _Instance]] = {}
         self._density: dict[tuple[str, bool, int], float] = {}
         weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
@@ -316,6 +320,11 @@ class PatchSampler:
             from ipfn_fast.noise import estimate_noise
 
             read = float(estimate_noise(noisy32) * unit_sphere(noisy32).scale)
+            share, top = cfg.noise_inflate
+            if share > 0:  # (an over-reading, as the estimate makes on CAD shapes)
+                draw = rng_for(cfg.seed, RNG_INFLATE, instance_id)
+                if draw.uniform() < share:
+                    read *= float(np.exp(draw.uniform(0.0, np.log(top))))
             if self.read_noise_max is not None:  # (the instance's units are the network's)
                 read = min(read, self.read_noise_max)
         inst = _Instance(noisy32, clean32, float(sigma0), read, ops.KDTree(noisy32),
