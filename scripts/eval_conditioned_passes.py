@@ -16,7 +16,10 @@ caps and the choice of weights stay today's):
 - ``rF``: F times r (e.g. ``r0.5``);
 - ``full``: the output's ``estimate_noise`` with every structure test.
 
-Prints one JSON line per cloud (CD x 1e5 of the input and of every arm) and, at the end, the
+The arm's noise replaces the second conditioned call's within one ``denoise``: for a cloud
+that reads inside the blend band (0.6-0.9 %), whose low side runs the plain ``lownoise``,
+that is the high side's second pass unless the low side's second pass takes the conditioned
+weights. Prints one JSON line per cloud (CD x 1e5 of the input and of every arm) and, at the end, the
 mean CD per arm and setting. Clouds without a second pass are run once (every arm equals it).
 
     python scripts/eval_conditioned_passes.py --weights runs/v26_noise_scratch27/best_weights.safetensors \
