@@ -126,12 +126,13 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     return parser
 
 
-def _range(text, flag: str) -> tuple[float, float]:
-    """``"LO,HI"`` -> ``(LO, HI)``; a ValueError naming ``flag`` otherwise."""
+def _range(text, flag: str, form: str = "LO,HI") -> tuple[float, float]:
+    """``"A,B"`` -> ``(A, B)`` as floats; a ValueError naming ``flag`` and its ``form``
+    otherwise."""
     try:
         lo, hi = (float(v) for v in str(text).split(","))
     except ValueError:
-        raise ValueError(f"{flag} must be LO,HI, got {text!r}") from None
+        raise ValueError(f"{flag} must be {form}, got {text!r}") from None
     return lo, hi
 
 
@@ -226,11 +227,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         if not model_config.noise_input:
             raise ValueError("--noise-inflate inflates the noise a conditioned network is "
                              "told: it needs --noise-input")
-        try:
-            share, top = (float(v) for v in args.noise_inflate.split(","))
-        except ValueError:
-            raise ValueError(f"--noise-inflate must be SHARE,TOP (e.g. 0.5,3), got "
-                             f"{args.noise_inflate!r}") from None
+        share, top = _range(args.noise_inflate, "--noise-inflate", "SHARE,TOP (e.g. 0.5,3)")
         if not (0 <= share <= 1 and math.isfinite(top) and top >= 1):
             raise ValueError(f"--noise-inflate must be SHARE,TOP with 0 <= SHARE <= 1 and "
                              f"a finite TOP >= 1, got {args.noise_inflate!r}")
