@@ -182,8 +182,10 @@
 #     --export runs/v27_noise_inflate/final_weights.safetensors
 # then v27 from step 6000 with --steps 8000, and beside it v28_noise_inflate_strong, forked
 # from v27's step-6175 checkpoint (best_val reset) with --noise-inflate 0.75,4 (checkpoint of
-# step 8000 committed; resume with RUN_DIR=runs/v28_noise_inflate_strong, --noise-inflate
-# 0.75,4, a higher --steps and the export path changed to its own folder).
+# step 8000 committed in v0.23; resume with RUN_DIR=runs/v28_noise_inflate_strong,
+# --noise-inflate 0.75,4, a higher --steps and the export path changed to its own folder).
+# v0.24 resumed v28 alone at one thread (HOURS=2.5) with --steps 12000, then --steps 14000
+# (stopped at step 12254 for the evaluations; that checkpoint is committed).
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
