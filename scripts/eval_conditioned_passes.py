@@ -76,6 +76,31 @@ def run_arm(points: np.ndarray, arm: str) -> tuple[np.ndarray, int]:
     return out, wrapper.calls
 
 
+def clouds(args: argparse.Namespace):
+    """The clouds of ``--shapes``, ``--resolutions``, ``--noise`` (Gaussian) and
+    ``--samplings`` (:func:`ipfn_fast.evaluate.evaluation_clouds`): ``(cloud, noisy as
+    float64)`` pairs. Also used by ``scripts/eval_self_pass.py``."""
+    specs = [("gaussian", float(s)) for s in args.noise.split(",")]
+    for c in evaluation_clouds([MESHES / s for s in args.shapes.split(",")],
+                               [int(r) for r in args.resolutions.split(",")], specs,
+                               args.samplings.split(",")):
+        yield c, np.asarray(c.noisy, np.float64)
+
+
+def print_table(sums: dict, arms: list[str]) -> None:
+    """The mean CD per setting (rows) and arm (columns, after the input's), and the mean
+    ratio to the input over the settings. ``sums``: ``{setting: {arm: [CD, ...]}}``."""
+    print("| setting | input | " + " | ".join(arms) + " |")
+    print("|---|---|" + "---|" * len(arms))
+    for setting, by_arm in sums.items():
+        cells = [f"{np.mean(by_arm[a]):.2f}" for a in ["input", *arms]]
+        print(f"| {setting} | " + " | ".join(cells) + " |")
+    total = {a: np.mean([np.mean(s[a]) / np.mean(s["input"]) for s in sums.values()])
+             for a in arms}
+    print("mean ratio to input over settings: "
+          + ", ".join(f"{a} {v:.4f}" for a, v in total.items()))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", required=True, help="a noise-conditioned weights file")
@@ -89,12 +114,8 @@ def main() -> None:
         ap.error(f"--weights {args.weights} is not a noise-conditioned network")
     arms = args.arms.split(",")
     pipeline.DEFAULT_MODEL = args.weights
-    specs = [("gaussian", float(s)) for s in args.noise.split(",")]
     sums: dict = collections.defaultdict(lambda: collections.defaultdict(list))
-    for c in evaluation_clouds([MESHES / s for s in args.shapes.split(",")],
-                               [int(r) for r in args.resolutions.split(",")], specs,
-                               args.samplings.split(",")):
-        noisy = np.asarray(c.noisy, np.float64)
+    for c, noisy in clouds(args):
         cds = {"input": chamfer_distance(noisy, c.clean) * 1e5}
         out, calls = run_arm(noisy, "auto")
         cds["auto"] = chamfer_distance(out, c.clean) * 1e5
@@ -107,15 +128,7 @@ def main() -> None:
             sums[setting][arm].append(cd)
         print(json.dumps({"shape": c.shape, "setting": setting, "second_pass": calls >= 2,
                           **{k: round(v, 3) for k, v in cds.items()}}), flush=True)
-    print("| setting | input | " + " | ".join(arms) + " |")
-    print("|---|---|" + "---|" * len(arms))
-    for setting, by_arm in sums.items():
-        cells = [f"{np.mean(by_arm[a]):.2f}" for a in ["input", *arms]]
-        print(f"| {setting} | " + " | ".join(cells) + " |")
-    total = {a: np.mean([np.mean(s[a]) / np.mean(s["input"]) for s in sums.values()])
-             for a in arms}
-    print("mean ratio to input over settings: "
-          + ", ".join(f"{a} {v:.4f}" for a, v in total.items()))
+    print_table(sums, arms)
 
 
 if __name__ == "__main__":

@@ -186,6 +186,18 @@
 # --noise-inflate 0.75,4, a higher --steps and the export path changed to its own folder).
 # v0.24 resumed v28 alone at one thread (HOURS=2.5) with --steps 12000, then --steps 14000
 # (stopped at step 12254 for the evaluations; that checkpoint is committed).
+# v0.25 took v28 on to step 12666 (lr halved to 6.25e-5 at 12400; log committed, its
+# checkpoint not: step 12254's stays) and exported it (runs/v28_noise_inflate_strong/
+# final_weights.safetensors, committed), then started v29_self_pass from those weights: a
+# quarter of every batch cut from the network's own output (--self-pass 0.25: a second pass
+# learnt on what the first leaves), scored on two passes (--val-passes 2):
+#   RUN_DIR=runs/v29_self_pass INIT_FROM=runs/v28_noise_inflate_strong/final_weights.safetensors \
+#     PRESET=lite PATCH_RADIUS=none LR=1e-4 LOSS_BALANCE=none VAL_EVERY=200 PATIENCE=3 \
+#     scripts/train_default.sh (the v28 flags) --steps 40000 --self-pass 0.25 --val-passes 2 \
+#     --export runs/v29_self_pass/final_weights.safetensors
+# (resume: the same command; INIT_FROM is ignored once the run folder has a checkpoint).
+# It ran at one thread with HOURS=2.4, stopped at step 3652 (best 0.5108 at 3600, lr 5e-5
+# since 1600); that checkpoint is committed.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

@@ -323,6 +323,62 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
         ipfn_fast.denoise(noisy, niters="twice")
 
 
+def test_a_default_that_learnt_its_second_pass_runs_it_alone(surface, monkeypatch, tmp_path):
+    """Weights trained with --self-pass (their JSON's train config) as the default: where
+    the repeat test asks for a second pass after a first pass of default, that pass is the
+    network alone on the first pass's output, told the residual's reading (no projection,
+    caps or lownoise); other weights keep the policy's second pass; OWN_SECOND_PASS forces
+    either."""
+    from dataclasses import replace
+
+    import ipfn_fast.noise as noise_module
+    import torch
+    from ipfn_fast import pipeline
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.nn import IterativePFN, config_from_preset
+    from ipfn_fast.weights import save_model
+
+    torch.manual_seed(0)
+    tiny = config_from_preset("lite", k=8, encoder_widths=(8, 8), embed_dim=16,
+                              decoder_widths=(8,))
+    net = IterativePFN(replace(tiny, noise_input=True, patch_radius=None)).eval()
+    learnt, plain = tmp_path / "learnt", tmp_path / "plain"
+    save_model(net, learnt, training={"train_config": {"self_pass": 0.25}})
+    save_model(net, plain, training={"train_config": {"self_pass": 0.0}})
+    noisy = add_noise(surface[2], "gaussian", 0.02, seed=5)
+
+    def run(default, *readings, **kwargs):
+        it = iter(readings)  # the input's reading, then the residual's (fractions)
+        with monkeypatch.context() as m:
+            m.setattr(pipeline, "DEFAULT_MODEL", str(default))
+            m.setattr(noise_module, "estimate_noise", lambda *a, **k: next(it))
+            return np.asarray(ipfn_fast.denoise(noisy, **kwargs))
+
+    def alone(default, once, reading):
+        told = reading * unit_sphere(once).scale
+        return np.asarray(ipfn_fast.denoise(once, model=str(default), guard=None, noise=told))
+
+    assert pipeline.own_second_pass() is False  # the shipped default did not learn one
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL", str(learnt))
+    assert pipeline.own_second_pass() is True
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL", "default")
+    for default in (learnt, plain):
+        once = run(default, 0.02, niters=1)
+        twice = run(default, 0.02, 0.008)
+        assert not np.array_equal(twice, once)  # the repeat test asked for a second pass
+        if default == learnt:
+            np.testing.assert_array_equal(twice, alone(learnt, once, 0.008))
+        else:  # the policy's pass (0.8 %: projected and capped) is another
+            assert np.abs(twice - alone(plain, once, 0.008)).max() > 1e-6
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "OWN_SECOND_PASS", True)
+        np.testing.assert_array_equal(run(plain, 0.02, 0.008),
+                                      alone(plain, run(plain, 0.02, niters=1), 0.008))
+        m.setattr(pipeline, "OWN_SECOND_PASS", False)
+        once = run(learnt, 0.02, niters=1)
+        assert np.abs(run(learnt, 0.02, 0.008) - alone(learnt, once, 0.008)).max() > 1e-6
+
+
 @pytest.mark.parametrize("sampling", ["poisson", "scanlines"])
 def test_default_does_no_harm_on_a_procedural_surface(surface, sampling):
     """The do-no-harm grid in small: the bumpy torus (not a training mesh), 5000 points,

@@ -328,6 +328,109 @@ def test_noise_inflate_tells_a_share_of_the_readings_inflated(tiny_mesh, tmp_pat
             T.TrainConfig(noise_inflate=bad)
 
 
+def test_self_pass_patches_are_the_networks_own_output(tiny_mesh, tmp_path):
+    """``self_pass``: a share of each batch's rows are cut from the network's own output on
+    the seed's wider noisy neighbourhood (P points nearest the seed, centred on the nearest,
+    weighted as stitching weighs them), with the clean points there as targets, the true
+    residual (at most the instance's noise) for the adaptive targets and the patch's own
+    reading; the other rows and the stream are those of a run without it. Validation then
+    scores two passes and logs the one-pass score beside them."""
+    from ipfn_fast.geometry import unit_sphere
+    from ipfn_fast.noise import estimate_noise
+
+    model = replace(TINY, noise_input=True, patch_radius=None)
+    plain = _trainer(tiny_mesh, tmp_path / "plain", model=model, sigma_range=(0.01, 0.02))
+    run = _trainer(tiny_mesh, tmp_path / "self", model=model, sigma_range=(0.01, 0.02),
+                   self_pass=0.5)
+    rows = [run.sampler.self_pass_rows(step) for step in range(60)]
+    assert 0.3 < np.mean(rows) < 0.7 and all(r.shape == (2,) for r in rows)
+    mixed = next(step for step, r in enumerate(rows) if r.any() and not r.all())
+    np.testing.assert_array_equal(rows[mixed], run.sampler.self_pass_rows(mixed))  # of the step
+    assert not plain.sampler.self_pass_rows(mixed).any()
+    # With the identity as its first pass a self-pass patch is the plain patch: the P noisy
+    # points nearest the seed (centred on the nearest of them, the seed itself) with the
+    # same clean points and weights; told its own reading, its sigma0 the RMS distance to
+    # the clean samples (at most the instance's noise).
+    seen = {}
+
+    def identity(patches, told):
+        seen["shape"], seen["told"] = patches.shape, told
+        return patches
+
+    index = 7
+    inst, _, seed = run.sampler._seed(index)
+    (noisy, clean, weights, sigma0, read), = run.sampler.self_pass_patches([index], identity)
+    assert seen["shape"] == (1, 2 * 64, 3) and seen["told"][0] == pytest.approx(inst.read)
+    same = plain.sampler.patch(index)
+    np.testing.assert_allclose(noisy, same[0], atol=1e-6)
+    np.testing.assert_allclose(clean, same[1], atol=1e-6)
+    np.testing.assert_allclose(weights, same[2], rtol=1e-5)
+    _, sq = inst.clean_tree.query(noisy + seed, 1)
+    assert sigma0 == pytest.approx(min(np.sqrt(np.mean(sq)), inst.sigma0), rel=1e-6)
+    assert 0 < sigma0 <= inst.sigma0
+    scale = unit_sphere(noisy).scale
+    expected = estimate_noise(noisy, radius=0.1 * inst.scale / scale, num_queries=250,
+                              structure_tests=False) * scale
+    assert read == pytest.approx(expected, rel=1e-6)
+    # ... and what the first pass returns is what the patch is cut from: halved about the
+    # seed, the same members at half the offsets.
+    def halfway(patches, told):
+        return patches * 0.5
+
+    (halved, *_), = run.sampler.self_pass_patches([index], halfway)
+    np.testing.assert_allclose(halved, same[0] * 0.5, atol=1e-6)
+    # The other rows of a batch are the plain run's patches; the stream is the same.
+    batch = run.sampler.batch(mixed, refine=halfway)
+    reference = plain.sampler.batch(mixed)
+    (kept,), (cut,) = np.flatnonzero(~rows[mixed]), np.flatnonzero(rows[mixed])
+    np.testing.assert_array_equal(batch[0][kept].numpy(), reference[0][kept].numpy())
+    assert not np.array_equal(batch[0][cut].numpy(), reference[0][cut].numpy())
+    np.testing.assert_array_equal(run.sampler.batch(mixed)[0].numpy(), reference[0].numpy())
+    # A training step filters with the network itself and stays finite; validation passes.
+    for _ in range(3):
+        loss, _ = run.train_step()
+        assert np.isfinite(loss)
+    assert run.model.training
+    with pytest.raises(ValueError, match="self_pass"):
+        T.TrainConfig(self_pass=1.5)
+    with pytest.raises(ValueError, match="val_passes"):
+        T.TrainConfig(val_passes=0)
+    with pytest.raises(ValueError, match="patch_radius"):
+        _trainer(tiny_mesh, tmp_path / "scaled", model=replace(TINY, patch_radius=PATCH_RADIUS),
+                 self_pass=0.5)
+
+
+def test_cli_self_pass_and_validation_passes(tiny_mesh, tmp_path, capsys):
+    """--self-pass and --val-passes reach the run's TrainConfig; with two passes log.csv
+    holds both scores, the passes' in val_score and one pass's in val_score_1pass, and
+    they differ; bad values and a scaled network name the flag."""
+    import csv
+
+    from ipfn_fast import cli
+
+    val_mesh = tmp_path / "torus.obj"
+    trimesh.creation.torus(1.0, 0.4, major_sections=24, minor_sections=12).export(val_mesh)
+    out = tmp_path / "run"
+    base = ["train", "--meshes", str(tiny_mesh), "--resolutions", "400", "--patch-size", "64",
+            "--batch-size", "2", "--threads", "1", "--val-points", "400", "--precision",
+            "float32", "--no-progress", "--noise-input"]
+    assert cli.main([*base, "--val", str(val_mesh), "--out", str(out), "--steps", "2",
+                     "--val-every", "2", "--patch-radius", "none", "--self-pass", "0.5",
+                     "--val-passes", "2"]) == 0
+    config = T.TrainConfig.from_dict(read_checkpoint(out / "checkpoint.safetensors")[1]["train_config"])
+    assert (config.self_pass, config.val_passes) == (0.5, 2)
+    with open(out / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    scored = [r for r in rows if r["val_score"]]
+    assert scored and scored[-1]["val_score_1pass"]
+    assert float(scored[-1]["val_score"]) != float(scored[-1]["val_score_1pass"])
+    capsys.readouterr()
+    for flags in (["--self-pass", "1.5", "--patch-radius", "none"], ["--self-pass", "0.5"],
+                  ["--val-passes", "0"]):
+        assert cli.main([*base, "--out", str(tmp_path / "bad"), *flags]) == 2
+        assert flags[0] in capsys.readouterr().err
+
+
 def _proper_rotation_between(pair, turned_pair) -> np.ndarray:
     """The map from a sampler pair to the same pair turned (fitted on the noisy half),
     asserted to be a proper rotation that turns the clean half alike."""

@@ -186,6 +186,15 @@ AUTO_REPEAT_SHARE = 1.0
 RESIDUAL_QUERIES = 250
 #: At most this many passes with ``niters="auto"`` (a third was not measured).
 AUTO_MAX_PASSES = 2
+#: ``niters="auto"``'s second pass where the ``default`` weights learnt their own (trained
+#: with ``ipfn-fast train --self-pass``, on patches cut from their own first pass's
+#: output): that network alone, told the residual's reading, without the projection, caps
+#: and quadric half that the policy gives the passes of weights that did not (what it was
+#: trained on is its raw output). "auto": where the default's training config has
+#: ``self_pass > 0``; True / False force it either way (evaluation scripts). Only where the
+#: first pass ran ``default`` (noise read at or above ``AUTO_LOW_NOISE_BELOW``); the
+#: repeat test that decides a second pass is the same.
+OWN_SECOND_PASS: bool | str = "auto"
 #: Neighbours of the PCA normals of the projection.
 NORMAL_K = 16
 #: ``guard="auto"``: where the first pass read below this (the band the policy projects
@@ -749,7 +758,8 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
                    device: torch.device, batch_size: int | None, num_threads: int,
                    progress: bool, precision: str, fast: bool,
                    quadric_half: bool = True, side: str | None = None,
-                   first_norm: Normalization | None = None) -> tuple[np.ndarray, float, bool]:
+                   first_norm: Normalization | None = None,
+                   own: bool = False) -> tuple[np.ndarray, float, bool]:
     """``niters`` passes of :func:`denoise` over the finite, non-outlier rows ``work``
     (``(M, 3)`` float64, input units) with one decision of the policy: the noise estimate,
     the weights, the projection and the cap are chosen once, before the first pass.
@@ -757,7 +767,10 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     ``AUTO_LOW_NOISE_BELOW`` (the weights, the kurtosis share, the quadric half) as just
     below or at that threshold whatever the level reads (:func:`blend_share`'s two sides);
     the caps still use the level. ``first_norm``: the first pass's normalisation, where the
-    caller has it already (else ``normalization`` or the cloud's own).
+    caller has it already (else ``normalization`` or the cloud's own). ``own`` (policy
+    only): the pass is the ``default`` network's own learnt second pass
+    (:data:`OWN_SECOND_PASS`): ``default`` told ``noise`` whatever it reads, without the
+    projection, the caps, the quadric half and the coherence step.
     Returns the filtered rows, the noise level the decision used (fraction of the
     network's scale; 0 where no level was needed) and whether the policy's last step
     (:func:`coherence_revert`, below :func:`coherence_below`) applies to this cloud."""
@@ -776,7 +789,9 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     elif policy and side == "high":
         decide = max(relative, AUTO_LOW_NOISE_BELOW)
     chosen = DEFAULT_MODEL if model is None else model
-    if policy and decide < AUTO_LOW_NOISE_BELOW:
+    # The policy's choices (weights by level, projection, caps): not for a learnt pass.
+    shaped = policy and not own
+    if shaped and decide < AUTO_LOW_NOISE_BELOW:
         chosen = LOW_NOISE_MODEL
         network = resolve_model(chosen, fast=fast)
     network = network.to(device)
@@ -791,7 +806,7 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
             network = network.with_precision(net_dtype)
 
     # Projection onto the normals (policy only) and the cap on every move (input units).
-    if policy:
+    if shaped:
         project = relative < AUTO_GUARD_BELOW
         max_move = auto_cap(relative) * sigma if project else None
     else:
@@ -801,10 +816,10 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
     # quadrics (structure_weights); on the first pass of a low-noise cloud also by the
     # shape of wider fits' residuals (kurtosis_weights), and the output is the mean of the
     # network's and the quadrics' capped moves (QUADRIC_SHARE).
-    structure = (policy and project and stitching and relative > 0
+    structure = (shaped and project and stitching and relative > 0
                  and work.shape[0] >= NORMAL_K_STRUCTURE)
     quadrics = structure and quadric_half and decide < QUADRIC_BELOW
-    revert = policy and project and stitching and 0 < relative < COHERENCE_BELOW
+    revert = shaped and project and stitching and 0 < relative < COHERENCE_BELOW
     if quadrics or revert:  # ... and only as far as the cloud's density allows
         if first_norm.patch_radius:  # measured once for the whole cloud (or a tiled run's)
             patch_radius = first_norm.patch_radius / first_norm.scale
@@ -856,6 +871,26 @@ def _policy_passes(work: np.ndarray, *, network, model, policy: bool, guard, noi
         work = moved
 
     return work, relative, revert
+
+
+@functools.lru_cache(maxsize=8)
+def _learnt_second_pass(key: tuple[str, float]) -> bool:
+    """Whether the weights at ``key`` (:func:`_model_cache_key`) were trained with
+    ``self_pass`` (their JSON's training config)."""
+    from ipfn_fast.weights import read_model_info
+
+    config = read_model_info(key[0]).get("training", {}).get("train_config") or {}
+    return float(config.get("self_pass") or 0.0) > 0.0
+
+
+def own_second_pass() -> bool:
+    """Whether ``niters="auto"``'s second pass after a first pass of ``default`` is the
+    network's own (:data:`OWN_SECOND_PASS`)."""
+    if OWN_SECOND_PASS != "auto":
+        return bool(OWN_SECOND_PASS)
+    from ipfn_fast.weights import resolve_weights_path
+
+    return _learnt_second_pass(_model_cache_key(resolve_weights_path(DEFAULT_MODEL)))
 
 
 def _residual_noise(points: np.ndarray, num_threads: int) -> float:
@@ -1095,6 +1130,8 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
             # and cap, and a clean output is left alone (README "External iterations").
             out, level, revert = run(out, noise=noise, niters=1, side=side,
                                      first_norm=first_norm)
+            # (a learnt second pass follows a first pass of default: the high side's)
+            own = policy and side == "high" and own_second_pass()
             for _ in range(AUTO_MAX_PASSES - 1):
                 repeat = (_repeat_test(out, level, normalization, num_threads)
                           if policy and stitching else None)
@@ -1103,7 +1140,7 @@ def denoise(points: Any, model: Any = None, *, patch_size: int = 1000, seed_k: f
                 residual, norm = repeat
                 # The pass sees the output at the scale just measured (computed once).
                 out, level, _ = run(out, noise=residual, niters=1, normalization=norm,
-                                    quadric_half=False)
+                                    quadric_half=False, own=own)
         if revert:  # decided by the first pass, applied to the moves of all of them
             out = coherence_revert(work, out, num_threads=num_threads)
         return out

@@ -111,6 +111,14 @@ def build_parser(prog: str = "ipfn-fast train") -> argparse.ArgumentParser:
     parser.add_argument("--raw-every", type=int, default=1, metavar="K",
                         help="with --ema, score the raw weights too at every K-th validation "
                              "(default 1; 0: never; each costs a second validation)")
+    parser.add_argument("--self-pass", type=float, default=0.0, metavar="SHARE",
+                        help="share of each batch's patches cut from the network's own output "
+                             "on the noisy neighbourhood (a second pass learnt on what the "
+                             "first leaves; needs --patch-radius none and --frame none; "
+                             "default 0)")
+    parser.add_argument("--val-passes", type=int, default=1, metavar="N",
+                        help="validate N passes (denoise's niters); with N > 1 log.csv also "
+                             "gets the one-pass score, val_score_1pass (default 1)")
     parser.add_argument("--steps", type=int, default=100000, help="total optimiser steps")
     parser.add_argument("--hours", type=float, default=None, help="stop this call after this long")
     parser.add_argument("--val-every", type=int, default=200)
@@ -232,6 +240,14 @@ def run_from_args(args: argparse.Namespace) -> int:
             raise ValueError(f"--noise-inflate must be SHARE,TOP with 0 <= SHARE <= 1 and "
                              f"a finite TOP >= 1, got {args.noise_inflate!r}")
         inflate = (share, top)
+    if not 0 <= args.self_pass <= 1:
+        raise ValueError(f"--self-pass must be a share in [0, 1], got {args.self_pass}")
+    if args.self_pass > 0 and (model_config.patch_radius is not None
+                               or model_config.frame != "none"):
+        raise ValueError("--self-pass filters patches in the cloud's own units: it needs "
+                         "--patch-radius none and --frame none")
+    if args.val_passes < 1:
+        raise ValueError(f"--val-passes must be >= 1, got {args.val_passes}")
     if args.frame_spin and model_config.frame != "pca":
         raise ValueError("--frame-spin turns patches about their principal frame's normal: "
                          "it needs --frame pca")
@@ -252,6 +268,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                                frame_spin=args.frame_spin,
                                noise_lr_factor=args.noise_lr_factor,
                                noise_inflate=inflate,
+                               self_pass=args.self_pass, val_passes=args.val_passes,
                                sampling_weights={s: weights.get(s, 1.0) for s in samplings})
     noise_options = _noise_options(args)
     if noise_options:

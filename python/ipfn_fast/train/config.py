@@ -60,6 +60,18 @@ class TrainConfig:
             unresolved parts of CAD shapes as noise (1.5-3.2x the truth), and a network that
             trusts it smooths them away. ``(0, 1)``: none (the data stream is the same
             either way: the factors have a generator of their own).
+        self_pass: share of each batch's patches that are the network's own output
+            instead of a noisy patch: the noisy neighbourhood of the patch's seed
+            (``SELF_PASS_WIDTH`` times the patch size) is filtered by the network as it is
+            at that step (no gradient, eval mode), and the patch is the ``patch_size``
+            filtered points nearest the seed, with the same clean targets, told its own
+            noise reading as :func:`ipfn_fast.denoise` reads a first pass's output. The
+            network learns a second pass on what its first leaves (smoothed edges and
+            left-over noise that Gaussian noise does not teach) instead of a policy tuned
+            for it. 0: none (the data stream is the same either way: the rows are drawn
+            from a generator of their own).
+        val_passes: passes of the validation (``denoise``'s ``niters``); with more than
+            one, ``log.csv`` also gets ``val_score_1pass``, the one-pass score.
         identity_start: zero the last decoder Linear of every module, so the untrained
             network is the identity (d = 0) instead of random tanh displacements of ~0.3.
         sigma_range: Gaussian noise std of the main component, fraction of the unit-sphere
@@ -123,6 +135,8 @@ class TrainConfig:
     lr: float = 1e-4
     noise_lr_factor: float = 1.0
     noise_inflate: tuple[float, float] = (0.0, 1.0)
+    self_pass: float = 0.0
+    val_passes: int = 1
     identity_start: bool = True
     sigma_range: tuple[float, float] = (0.005, 0.03)
     low_sigma_range: tuple[float, float] = (0.0005, 0.005)
@@ -165,6 +179,10 @@ class TrainConfig:
             raise ValueError(f"noise_inflate must be (share, top) with 0 <= share <= 1 and a "
                              f"finite top >= 1, got {self.noise_inflate!r}")
         self.noise_inflate = (share, top)
+        if not (isinstance(self.self_pass, (int, float)) and 0 <= self.self_pass <= 1):
+            raise ValueError(f"self_pass must be a share in [0, 1], got {self.self_pass!r}")
+        if not (isinstance(self.val_passes, int) and self.val_passes >= 1):
+            raise ValueError(f"val_passes must be an integer >= 1, got {self.val_passes!r}")
         if self.loss not in ("adaptive", "fixed"):
             raise ValueError(f"loss must be 'adaptive' or 'fixed', got {self.loss!r}")
         if self.target not in ("nearest", "plane"):

@@ -38,7 +38,13 @@ __all__ = [
 ]
 
 # Purposes of the seeded generators: keeps the streams independent of each other.
-RNG_CLOUD, RNG_PATCH, RNG_TARGET, RNG_VAL, RNG_INFLATE = 1, 2, 3, 4, 5
+RNG_CLOUD, RNG_PATCH, RNG_TARGET, RNG_VAL, RNG_INFLATE, RNG_SELF = 1, 2, 3, 4, 5, 6
+
+#: ``TrainConfig.self_pass``: the noisy neighbourhood a self-pass patch is filtered in, in
+#: patch sizes. Its inner half is then about as far from the neighbourhood's rim as a
+#: stitched point is from the rim of the patch it is taken from, so the patch is not made
+#: of the rim's poorly filtered points (a patch's outer points see one side only).
+SELF_PASS_WIDTH = 2
 
 MESH_SUFFIXES = {".obj", ".off", ".stl", ".ply", ".glb", ".gltf", ".3mf", ".dae"}
 POINT_SUFFIXES = {".xyz", ".txt", ".npy", ".pcd", ".las", ".laz", ".pts"}
@@ -211,6 +217,7 @@ class _Instance:
     read: float | None  # ... as estimate_noise reads it on `noisy` (noise-conditioned runs)
     noisy_tree: ops.KDTree
     clean_tree: ops.KDTree
+    scale: float = 1.0  # unit-sphere radius of `noisy` (the scale its noise is read at)
 
 
 def draw_sigma(rng: np.random.Generator, config: TrainConfig) -> float:
@@ -281,6 +288,10 @@ class PatchSampler:
         if config.noise_inflate[0] > 0 and not read_noise:
             raise ValueError("noise_inflate inflates the noise a conditioned network is told: "
                              "it needs read_noise (a ModelConfig with noise_input)")
+        if config.self_pass > 0 and (patch_radius is not None or frame != "none"):
+            raise ValueError("self_pass filters patches in the instance's own units: it needs "
+                             "a network without patch scaling or frames (patch_radius=None, "
+                             "frame='none')")
         self._instances: dict[int, tuple[int, _Instance]] = {}
         self._density: dict[tuple[str, bool, int], float] = {}
         weights = {s: config.sampling_weights.get(s, 0.0) for s, c in bank.clouds.items() if c}
@@ -328,7 +339,7 @@ class PatchSampler:
             if self.read_noise_max is not None:  # (the instance's units are the network's)
                 read = min(read, self.read_noise_max)
         inst = _Instance(noisy32, clean32, float(sigma0), read, ops.KDTree(noisy32),
-                         ops.KDTree(clean32))
+                         ops.KDTree(clean32), float(unit_sphere(noisy32).scale))
         self._instances[stream] = (instance_id, inst)
         return inst
 
@@ -341,6 +352,70 @@ class PatchSampler:
             self._density[key] = float(sphere / net)
         return self._density[key]
 
+    def _seed(self, index: int) -> tuple[_Instance, np.random.Generator, np.ndarray]:
+        """Patch ``index``'s instance, its generator (the seed drawn) and seed ``(1, 3)``."""
+        cfg = self.config
+        stream = index % cfg.streams
+        instance_id = stream + cfg.streams * ((index // cfg.streams) // cfg.patches_per_cloud)
+        inst = self._instance(stream, instance_id)
+        rng = rng_for(cfg.seed, RNG_PATCH, index)
+        return inst, rng, inst.noisy[rng.integers(len(inst.noisy))][None, :]
+
+    def self_pass_rows(self, step: int) -> np.ndarray:
+        """Which rows of step ``step``'s batch are self-pass patches (``(B,)`` bool)."""
+        b, share = self.config.batch_size, self.config.self_pass
+        if share <= 0:
+            return np.zeros(b, dtype=bool)
+        return rng_for(self.config.seed, RNG_SELF, step).uniform(size=b) < share
+
+    def self_pass_patches(self, indices, refine):
+        """Patches ``indices`` as the network's own output (``TrainConfig.self_pass``):
+        the ``SELF_PASS_WIDTH * P`` noisy points nearest each seed go through ``refine``
+        (``(S, W, 3)`` float32 patches centred on their seeds, ``(S,)`` float32 readings or
+        None -> filtered ``(S, W, 3)``), and each patch is the ``P`` filtered points nearest
+        its seed, centred on the nearest of them, as a second pass plans its patches on the
+        first pass's output. Returns :meth:`patch`'s tuples: the clean patch is the
+        ``1.2 P`` clean points nearest that centre; ``sigma0`` (for the adaptive targets)
+        the filtered points' RMS distance to the clean samples, at most the instance's
+        noise; ``read`` the patch's noise read as the policy reads a first pass's output
+        (:func:`ipfn_fast.pipeline._residual_noise`: no structure tests, its queries), with
+        the estimate's balls at the instance's scale."""
+        from ipfn_fast.noise import estimate_noise
+        from ipfn_fast.ops import patch_weights
+        from ipfn_fast.pipeline import RESIDUAL_QUERIES
+
+        cfg = self.config
+        seeds = [self._seed(int(i)) for i in indices]
+        width = min([SELF_PASS_WIDTH * cfg.patch_size] + [len(inst.noisy) for inst, *_ in seeds])
+        wide = np.stack([inst.noisy[inst.noisy_tree.query(seed, width)[0][0]] - seed
+                         for inst, _, seed in seeds]).astype(np.float32)
+        told = (np.array([inst.read for inst, *_ in seeds], dtype=np.float32)
+                if self.read_noise else None)
+        filtered = np.asarray(refine(wide, told), dtype=np.float32)
+        items = []
+        for (inst, _, seed), out in zip(seeds, filtered):
+            size = min(cfg.patch_size, len(out))
+            members, _ = ops.KDTree(out).query(np.zeros((1, 3), np.float32), size)
+            centre = out[members[0, 0]]
+            noisy = out[members[0]] - centre
+            weights = patch_weights((noisy.astype(np.float64) ** 2).sum(axis=1)[None])[0]
+            weights = weights.astype(np.float64) / weights.sum()
+            origin = seed + centre
+            cidx, _ = inst.clean_tree.query(origin, min(round(1.2 * size), len(inst.clean)))
+            clean = inst.clean[cidx[0]] - origin
+            _, sq = inst.clean_tree.query(noisy + origin, 1)
+            sigma0 = min(float(np.sqrt(np.mean(sq))), inst.sigma0)
+            read = None
+            if self.read_noise:
+                scale = unit_sphere(noisy).scale
+                read = float(estimate_noise(noisy, radius=0.1 * inst.scale / scale,
+                                            num_queries=RESIDUAL_QUERIES,
+                                            structure_tests=False) * scale)
+                if self.read_noise_max is not None:
+                    read = min(read, self.read_noise_max)
+            items.append((noisy, clean, weights.astype(np.float32), sigma0, read))
+        return items
+
     def patch(self, index: int):
         """Patch pair number ``index``: ``(noisy (P,3), clean (1.2P,3), weights (P,), sigma0,
         read)``, both centred on the seed (a noisy point) and in network units, weights
@@ -349,14 +424,10 @@ class PatchSampler:
         from ipfn_fast.ops import patch_weights
 
         cfg = self.config
-        stream = index % cfg.streams
-        instance_id = stream + cfg.streams * ((index // cfg.streams) // cfg.patches_per_cloud)
-        inst = self._instance(stream, instance_id)
-        rng = rng_for(cfg.seed, RNG_PATCH, index)
+        inst, rng, seed_point = self._seed(index)
         n_points = len(inst.noisy)
         patch_size = min(cfg.patch_size, n_points)
         clean_size = min(round(1.2 * patch_size), n_points)
-        seed_point = inst.noisy[rng.integers(n_points)][None, :]
         idx, sq = inst.noisy_tree.query(seed_point, patch_size)
         cidx, _ = inst.clean_tree.query(seed_point, clean_size)
         noisy = inst.noisy[idx[0]] - seed_point
@@ -383,14 +454,21 @@ class PatchSampler:
             noisy, clean = noisy @ rot, clean @ rot
         return noisy, clean, weights.astype(np.float32), sigma0, read
 
-    def batch(self, step: int):
+    def batch(self, step: int, refine=None):
         """Batch of step ``step`` as torch tensors: noisy (B,P,3), clean (B,1.2P,3),
         weights (B,P); sigma0 (B,) float64 numpy; read (B,) float32 tensor of the read noise
-        stds (None without ``read_noise``)."""
+        stds (None without ``read_noise``). With ``refine`` (the network's first pass, see
+        :meth:`self_pass_patches`) the rows of :meth:`self_pass_rows` are self-pass
+        patches; without it every row is a noisy patch."""
         import torch
 
         b = self.config.batch_size
-        items = [self.patch(step * b + i) for i in range(b)]
+        rows = self.self_pass_rows(step) if refine is not None else np.zeros(b, dtype=bool)
+        items = [None if rows[i] else self.patch(step * b + i) for i in range(b)]
+        if rows.any():
+            chosen = np.flatnonzero(rows)
+            for i, item in zip(chosen, self.self_pass_patches(step * b + chosen, refine)):
+                items[i] = item
         noisy = torch.from_numpy(np.stack([it[0] for it in items]).astype(np.float32))
         clean = torch.from_numpy(np.stack([it[1] for it in items]).astype(np.float32))
         weights = torch.from_numpy(np.stack([it[2] for it in items]))

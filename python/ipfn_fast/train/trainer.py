@@ -150,7 +150,7 @@ def recalibrate_norm(model: torch.nn.Module, sampler: PatchSampler, batches: int
 
 
 def validation_score(model, val_banks: dict, settings, seed: int,
-                     device=None) -> tuple[float, dict[str, float]]:
+                     device=None, passes: int = 1) -> tuple[float, dict[str, float]]:
     """Validation score: mean over clouds and settings of CD(filtered) / CD(noisy), fixed
     noise and seeds; and the mean absolute CD of each setting (``"sampling@noise"``).
 
@@ -160,13 +160,15 @@ def validation_score(model, val_banks: dict, settings, seed: int,
         val_banks: ``{sampling: CloudBank}`` of the validation clouds.
         settings: ``(sampling, noise)`` pairs (``TrainConfig.val_settings``).
         seed: the run's seed (the noise of each cloud follows from it).
+        passes: ``denoise``'s ``niters`` (a noise-conditioned network is told the
+            residual's reading on later passes).
     """
     from ipfn_fast.metrics import chamfer_distance
     from ipfn_fast.pipeline import denoise
 
     ratios, cds = [], {}
     for name, clean, noisy in validation_clouds(val_banks, settings, seed):
-        filtered = denoise(noisy, model=model, device=device, guard=None)
+        filtered = denoise(noisy, model=model, device=device, guard=None, niters=passes)
         cd = chamfer_distance(filtered, clean)
         ratios.append(cd / chamfer_distance(noisy, clean))
         cds.setdefault(name, []).append(cd)
@@ -260,13 +262,25 @@ class Trainer:
         return torch.autocast(self.device.type, dtype=self.autocast_dtype)
 
     # -- one optimiser step ------------------------------------------------------------
+    def _first_pass(self, patches: np.ndarray, told: np.ndarray | None) -> np.ndarray:
+        """The network as it is now on ``(S, W, 3)`` float32 patches (``told``: their
+        noise readings, for a conditioned network), in eval mode without gradient: the
+        first pass that ``TrainConfig.self_pass`` patches are cut from."""
+        self.model.eval()
+        with torch.no_grad(), self._autocast():
+            x = torch.from_numpy(patches).to(self.device)
+            noise = None if told is None else torch.from_numpy(told).to(self.device)
+            return self.model(x, noise=noise).float().cpu().numpy()
+
     def train_step(self) -> tuple[float, list[float]]:
+        # (the batch first: its self-pass rows run the network in eval mode)
+        refine = self._first_pass if self.config.self_pass > 0 else None
+        noisy, clean, weights, sigma0, read = self.sampler.batch(self.step, refine)
         self.model.train()
         if self.config.freeze_norm:
             for module in self.model.modules():
                 if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
                     module.eval()
-        noisy, clean, weights, sigma0, read = self.sampler.batch(self.step)
         noisy, clean, weights = (t.to(self.device, non_blocking=True) for t in (noisy, clean, weights))
         if read is not None:  # a noise-conditioned network sees the estimate, as at inference
             read = read.to(self.device)
@@ -328,9 +342,10 @@ class Trainer:
         with self.evaluation_weights(average) as model:
             return self._score(model)
 
-    def _score(self, model) -> tuple[float, dict[str, float]]:
+    def _score(self, model, passes: int | None = None) -> tuple[float, dict[str, float]]:
         return validation_score(model, self.val_banks, self.config.val_settings,
-                                self.config.seed, self.device)
+                                self.config.seed, self.device,
+                                passes or self.config.val_passes)
 
     # -- checkpoints ---------------------------------------------------------------------
     def _meta(self, with_optimizer: bool) -> tuple[dict[str, torch.Tensor], dict]:
@@ -501,6 +516,8 @@ class Trainer:
                    "val_score", *[f"val_cd_{s}" for s in settings]]
         if self.ema is not None:
             columns.append("val_score_raw")  # the raw weights' score beside the average's
+        if self.config.val_passes > 1:
+            columns.append("val_score_1pass")  # one pass's score beside the passes'
         log, writer = _open_log(self.run_dir / "log.csv", columns)
         bar = None
         if progress:
@@ -526,7 +543,7 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{running:.3e}", lr=self.optimizer.param_groups[0]["lr"])
-                val, per_setting, raw_val = "", {}, ""
+                val, per_setting, raw_val, one_pass = "", {}, "", ""
                 if self.step % self.config.val_every == 0:
                     every = self.config.raw_val_every
                     if (self.ema is not None and every
@@ -534,6 +551,8 @@ class Trainer:
                         raw_val = self.validate(average=False)[0]
                     with self.evaluation_weights() as model:  # best is written of these
                         score, per_setting = self._score(model)
+                        if self.config.val_passes > 1:
+                            one_pass = self._score(model, passes=1)[0]
                         if not math.isnan(score):
                             self.scheduler.step(score)
                             if score < self.best_val:
@@ -554,6 +573,8 @@ class Trainer:
                            **{f"val_cd_{s}": per_setting.get(s, "") for s in settings}}
                     if self.ema is not None:
                         row["val_score_raw"] = raw_val
+                    if self.config.val_passes > 1:
+                        row["val_score_1pass"] = one_pass
                     writer.writerow(row)
                     log.flush()
         finally:
