@@ -405,7 +405,11 @@ _SHEET_KURTOSIS = 2.2
 _NOISE_KURTOSIS = 2.5
 
 
-def estimate_noise(points, *, radius: float = 0.1, quantile: float = 0.25,
+#: :func:`estimate_noise`'s ball radius, a fraction of the cloud's unit-sphere radius.
+BALL_RADIUS = 0.1
+
+
+def estimate_noise(points, *, radius: float = BALL_RADIUS, quantile: float = 0.25,
                    num_queries: int = 1000, seed: int = 0, num_threads: int = -1,
                    structure_tests: bool = True) -> float:
     """Estimates the noise level of a cloud of samples of a surface.

@@ -893,14 +893,19 @@ def own_second_pass() -> bool:
     return _learnt_second_pass(_model_cache_key(resolve_weights_path(DEFAULT_MODEL)))
 
 
-def _residual_noise(points: np.ndarray, num_threads: int) -> float:
+def _residual_noise(points: np.ndarray, num_threads: int,
+                    cloud_scale: float | None = None) -> float:
     """The noise std left in a filtered output ``(M, 3)``, in its units: the estimate
     without the structure tests (a filtered output is smooth: they would read it as clean),
-    on ``RESIDUAL_QUERIES`` queries."""
-    from ipfn_fast.noise import estimate_noise
+    on ``RESIDUAL_QUERIES`` queries. ``cloud_scale``: for a piece of a larger cloud (a
+    training patch), that cloud's unit-sphere radius, so that the estimate's balls are the
+    size they would be on the whole cloud."""
+    from ipfn_fast.noise import BALL_RADIUS, estimate_noise
 
-    return float(estimate_noise(points, num_queries=RESIDUAL_QUERIES, num_threads=num_threads,
-                                structure_tests=False) * unit_sphere(points).scale)
+    scale = unit_sphere(points).scale
+    radius = BALL_RADIUS * (cloud_scale / scale if cloud_scale else 1.0)
+    return float(estimate_noise(points, radius=radius, num_queries=RESIDUAL_QUERIES,
+                                num_threads=num_threads, structure_tests=False) * scale)
 
 
 def _repeat_test(work: np.ndarray, level: float, normalization: Normalization | None,

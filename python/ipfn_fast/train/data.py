@@ -378,11 +378,9 @@ class PatchSampler:
         ``1.2 P`` clean points nearest that centre; ``sigma0`` (for the adaptive targets)
         the filtered points' RMS distance to the clean samples, at most the instance's
         noise; ``read`` the patch's noise read as the policy reads a first pass's output
-        (:func:`ipfn_fast.pipeline._residual_noise`: no structure tests, its queries), with
-        the estimate's balls at the instance's scale."""
-        from ipfn_fast.noise import estimate_noise
+        (:func:`ipfn_fast.pipeline._residual_noise`, its balls at the instance's scale)."""
         from ipfn_fast.ops import patch_weights
-        from ipfn_fast.pipeline import RESIDUAL_QUERIES
+        from ipfn_fast.pipeline import _residual_noise
 
         cfg = self.config
         seeds = [self._seed(int(i)) for i in indices]
@@ -407,10 +405,7 @@ class PatchSampler:
             sigma0 = min(float(np.sqrt(np.mean(sq))), inst.sigma0)
             read = None
             if self.read_noise:
-                scale = unit_sphere(noisy).scale
-                read = float(estimate_noise(noisy, radius=0.1 * inst.scale / scale,
-                                            num_queries=RESIDUAL_QUERIES,
-                                            structure_tests=False) * scale)
+                read = _residual_noise(noisy, 1, cloud_scale=inst.scale)
                 if self.read_noise_max is not None:
                     read = min(read, self.read_noise_max)
             items.append((noisy, clean, weights.astype(np.float32), sigma0, read))
