@@ -20,6 +20,14 @@ Then the floor of the Rust-pass step in each precision: the matmul FLOPs of one 
 and backward passes) over the matmul rate measured here on all threads (an (8000, 256) x
 (256, 256) product, the shape of the widest edge and decoder layers), and how far the
 measured step is above it.
+
+``--self-pass SHARE`` adds a table of what ``ipfn-fast train --self-pass SHARE`` costs: the
+noise-conditioned network without patch scaling (what that option needs), bf16 where
+native, Rust passes, with and without SHARE of every batch cut from the network's own
+first pass (a forward pass without gradient over 2P points per such row), interleaved on
+the same data stream.
+
+    python benches/bench_train.py --presets lite --self-pass 0.25 --steps 10
 """
 
 from __future__ import annotations
@@ -73,11 +81,15 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=6, help="timed steps per variant")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default all)")
+    parser.add_argument("--self-pass", type=float, default=None, metavar="SHARE",
+                        help="only time --self-pass SHARE against none (see above)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"bf16 native on this CPU: {bf16_supported(torch.device('cpu'))}")
+    if args.self_pass is not None:
+        return self_pass_table(args)
     variants = [(precision, ops) for precision in ("float32", "bfloat16")
                 for ops in ("pytorch", "rust")]
     rows, floors = [], []
@@ -132,6 +144,43 @@ def main() -> int:
     for preset, precision, flops, rate, step in floors:
         print(f"| {preset} | {precision} | {flops / 1e9:.0f} | {rate / 1e9:.0f} | "
               f"{flops / rate:.2f} | {step:.2f} | {step * rate / flops:.1f}x |")
+    return 0
+
+
+def self_pass_table(args: argparse.Namespace) -> int:
+    """The ``--self-pass`` table: median s/step with and without the share, per preset."""
+    from dataclasses import replace
+
+    if not 0 < args.self_pass <= 1:
+        raise SystemExit(f"error: --self-pass must be a share in (0, 1], got {args.self_pass}")
+    precision = "bfloat16" if bf16_supported(torch.device("cpu")) else "float32"
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        bank = _bank(Path(tmp))
+        for preset in args.presets.split(","):
+            overrides = {} if args.k is None else {"k": args.k}
+            model = replace(config_from_preset(preset, **overrides), noise_input=True,
+                            patch_radius=None)
+            trainers = {}
+            for share in (0.0, args.self_pass):
+                cfg = TrainConfig(batch_size=args.batch_size, lr=1e-4, precision=precision,
+                                  val_every=10**9, checkpoint_every=10**9, self_pass=share)
+                torch.manual_seed(0)
+                trainers[share] = Trainer(model, cfg, bank, Path(tmp) / f"{preset}_sp{share}")
+            times = {share: [] for share in trainers}
+            for step in range(args.steps + 1):  # step 0 warms up
+                for share, trainer in trainers.items():
+                    start = time.perf_counter()
+                    trainer.train_step()
+                    if step:
+                        times[share].append(time.perf_counter() - start)
+            med = {share: statistics.median(t) for share, t in times.items()}
+            rows.append((f"{preset} (k = {model.k})", med[0.0], med[args.self_pass]))
+    print(f"\n| preset ({precision}, noise input) | no self-pass s/step | self-pass "
+          f"{args.self_pass:g} s/step | cost | steps/h with it |")
+    print("|---|---|---|---|---|")
+    for preset, plain, own in rows:
+        print(f"| {preset} | {plain:.2f} | {own:.2f} | {own / plain:.2f}x | {3600 / own:.0f} |")
     return 0
 
 

@@ -198,6 +198,18 @@
 # (resume: the same command; INIT_FROM is ignored once the run folder has a checkpoint).
 # It ran at one thread with HOURS=2.4, stopped at step 3652 (best 0.5108 at 3600, lr 5e-5
 # since 1600); that checkpoint is committed.
+# v0.26 resumed it (the same command, HOURS=2.1) to step 5305, where it had flattened (best
+# still 0.5108 at 3600; lr 1.25e-5 since 5200); its checkpoint stays step 3652's (a
+# flattened run is not resumed); step 3600's weights are committed as
+# runs/v29_self_pass/step3600_weights.safetensors (the candidate default evaluated in
+# v0.26, not shipped: behind v0.1 at 100K points).
+# v0.26's fix probe, v30_dense: those weights fine-tuned with 100K-point clouds in the bank
+# (stopped at step 1200, export committed; checkpoint not):
+#   RUN_DIR=runs/v30_dense INIT_FROM=runs/v29_self_pass/step3600_weights.safetensors \
+#     LR=5e-5 HOURS=1.0 ... (the v29 command) ... --seed 8 --resolutions 10000,50000,100000 \
+#     --export runs/v30_dense/final_weights.safetensors
+# To continue it next session, start a run from that export (INIT_FROM=runs/v30_dense/
+# final_weights.safetensors) with the same flags; keep --seed 8 so the validation clouds stay.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail
