@@ -74,6 +74,22 @@ def matmul_rate(dtype: torch.dtype, seconds: float = 1.0) -> float:
     return count * 2 * 8000 * 256 * 256 / (time.perf_counter() - start)
 
 
+def interleaved_medians(trainers: dict, steps: int,
+                        context=lambda _key: contextlib.nullcontext()) -> dict:
+    """Median seconds of ``steps`` training steps per trainer, one step of each in turn (so
+    that a shared machine's load hits all alike), after one warm-up step each (allocations,
+    oneDNN kernels); ``context(key)`` wraps each of that trainer's steps."""
+    times = {key: [] for key in trainers}
+    for step in range(steps + 1):
+        for key, trainer in trainers.items():
+            start = time.perf_counter()
+            with context(key):
+                trainer.train_step()
+            if step:
+                times[key].append(time.perf_counter() - start)
+    return {key: statistics.median(t) for key, t in times.items()}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", default="lite,medium")
@@ -108,16 +124,8 @@ def main() -> int:
                 torch.manual_seed(0)
                 trainers[precision, ops] = Trainer(model, cfg, bank,
                                                    Path(tmp) / f"{preset}_{precision}_{ops}")
-            times = {v: [] for v in trainers}
-            for step in range(args.steps + 1):  # step 0 warms up: allocations, oneDNN kernels
-                for (precision, ops), trainer in trainers.items():
-                    context = pytorch_edge_ops() if ops == "pytorch" else contextlib.nullcontext()
-                    start = time.perf_counter()
-                    with context:
-                        trainer.train_step()
-                    if step:
-                        times[precision, ops].append(time.perf_counter() - start)
-            med = {v: statistics.median(t) for v, t in times.items()}
+            med = interleaved_medians(trainers, args.steps, lambda v: (
+                pytorch_edge_ops() if v[1] == "pytorch" else contextlib.nullcontext()))
             k = model.k
             for precision, rate in rates.items():
                 floors.append((f"{preset} (k = {k})", precision,
@@ -167,14 +175,7 @@ def self_pass_table(args: argparse.Namespace) -> int:
                                   val_every=10**9, checkpoint_every=10**9, self_pass=share)
                 torch.manual_seed(0)
                 trainers[share] = Trainer(model, cfg, bank, Path(tmp) / f"{preset}_sp{share}")
-            times = {share: [] for share in trainers}
-            for step in range(args.steps + 1):  # step 0 warms up
-                for share, trainer in trainers.items():
-                    start = time.perf_counter()
-                    trainer.train_step()
-                    if step:
-                        times[share].append(time.perf_counter() - start)
-            med = {share: statistics.median(t) for share, t in times.items()}
+            med = interleaved_medians(trainers, args.steps)
             rows.append((f"{preset} (k = {model.k})", med[0.0], med[args.self_pass]))
     print(f"\n| preset ({precision}, noise input) | no self-pass s/step | self-pass "
           f"{args.self_pass:g} s/step | cost | steps/h with it |")
