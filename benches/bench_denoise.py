@@ -5,12 +5,16 @@ the pre/post-processing share, and stitching against numpy in the same run.
     python benches/bench_denoise.py --presets lite --rounds 3 # lite only (~2 min)
     python benches/bench_denoise.py --points 10000 --seed-k 3
     python benches/bench_denoise.py --presets lite,medium:k=16,runs/v8/w.safetensors --paper-rounds 2
+    python benches/bench_denoise.py --presets lite --rounds 3 --defaults v0.1=old.safetensors
 
 A noisy (1 %) Poisson-disk sample of a procedural torus (no data files needed). ``lite`` runs
 the shipped weights, ``paper`` (any preset, ``NAME:k=N`` with another k) random weights of
 that architecture (speed does not depend on the values), a ``.safetensors`` path those
-weights; all but ``lite`` run ``--paper-rounds`` rounds. The precisions alternate round by round so that a shared machine's
-load hits both alike; times are medians.
+weights; all but ``lite`` run ``--paper-rounds`` rounds. ``--defaults NAME=WEIGHTS`` adds
+``lite`` rows with those weights in the shipped ``default``'s place under the whole policy
+(:data:`ipfn_fast.pipeline.DEFAULT_MODEL`), e.g. a former default against today's. The
+precisions (and the defaults) alternate round by round so that a shared machine's load hits
+all alike; times are medians.
 
 Columns: seconds and points/s of the whole call; ``pre/post`` = the share of the wall time
 outside :func:`ipfn_fast.pipeline.filter_patches` (normalisation, FPS seeds, kNN patches,
@@ -120,7 +124,17 @@ def main() -> int:
     parser.add_argument("--presets", default="lite,paper")
     parser.add_argument("--paper-rounds", type=int, default=1, help="rounds for the paper model")
     parser.add_argument("--seed-k", type=float, default=None, help="default: denoise's")
+    parser.add_argument("--defaults", default="",
+                        help="comma list of NAME=WEIGHTS: lite rows with these weights as the "
+                             "policy's default, alternated with the shipped one")
     args = parser.parse_args()
+    defaults = {"lite": pipeline.DEFAULT_MODEL}
+    for item in (i.strip() for i in args.defaults.split(",") if i.strip()):
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"--defaults: expected NAME=WEIGHTS, got {item!r}")
+        ipfn_fast.load_model(path)  # a bad file fails here, naming it, before any timing
+        defaults[f"lite, {name} as default"] = path
     threads = torch.get_num_threads()
     mesh = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
     clean = poisson_disk_sample(np.asarray(mesh.vertices), np.asarray(mesh.faces), args.points)
@@ -138,7 +152,7 @@ def main() -> int:
     filter_patches = pipeline.filter_patches
 
     def timed_filter(network, unit, plan, *a, **kw):
-        patches[0] = plan.indices.shape[0]
+        patches[0] += plan.indices.shape[0]  # every pass of the call (a second pass too)
         start = time.perf_counter()
         try:
             return filter_patches(network, unit, plan, *a, **kw)
@@ -157,10 +171,13 @@ def main() -> int:
           + f"; floor rates float32 {rates['float32']:.0f}, bfloat16 {rates['bfloat16']:.0f}",
           flush=True)
     rows = []
+    shipped = pipeline.DEFAULT_MODEL
     for preset in args.presets.split(","):
+        arms = {preset: shipped}
         if preset == "lite":
             model = None
             config = pipeline.resolve_model(None).config
+            arms = defaults
         elif preset.endswith(".safetensors"):
             model = ipfn_fast.load_model(preset).eval().fuse()
             config = model.config
@@ -172,33 +189,41 @@ def main() -> int:
             overrides = {"k": int(k)} if k else {}
             model = IterativePFN(config_from_preset(name, **overrides)).eval().fuse()
             config = model.config
-        ipfn_fast.denoise(noisy[:3000], model, **options)  # warm-up: weights, pools, kernels
-        times: dict[str, list[tuple[float, float]]] = {"float32": [], "auto": []}
+        times: dict[tuple[str, str], list[tuple[float, float]]] = {
+            (arm, precision): [] for arm in arms for precision in ("float32", "auto")}
+        for arm, weights in arms.items():  # warm-up: weights, pools, kernels
+            pipeline.DEFAULT_MODEL = weights
+            ipfn_fast.denoise(noisy[:3000], model, **options)
         rounds = args.rounds if preset == "lite" else args.paper_rounds
-        for _ in range(rounds):
-            for precision, runs in times.items():
-                inside[0] = 0.0
-                start = time.perf_counter()
-                ipfn_fast.denoise(noisy, model, precision=precision, **options)
-                runs.append((time.perf_counter() - start, inside[0]))
-                print(f"  {preset} {precision}: {runs[-1][0]:.1f} s", flush=True)
+        try:
+            for _ in range(rounds):
+                for (arm, precision), runs in times.items():
+                    pipeline.DEFAULT_MODEL = arms[arm]
+                    inside[0], patches[0] = 0.0, 0
+                    start = time.perf_counter()
+                    ipfn_fast.denoise(noisy, model, precision=precision, **options)
+                    runs.append((time.perf_counter() - start, inside[0], patches[0]))
+                    print(f"  {arm} {precision}: {runs[-1][0]:.1f} s", flush=True)
+        finally:
+            pipeline.DEFAULT_MODEL = shipped
         graph_flops, layer_flops = network_flops(config, 1000)
-        for precision, runs in times.items():
+        for (arm, precision), runs in times.items():
             total = statistics.median(r[0] for r in runs)
             net = statistics.median(r[1] for r in runs)
             ran = str(pipeline.resolve_precision(precision, "cpu")).replace("torch.", "")
-            floor = patches[0] * (graph_flops / rates["float32"] + layer_flops / rates[ran]) / 1e9
-            rows.append((preset, precision, ran, total, args.points / total,
-                         (total - net) / total, floor, floor / net,
+            filtered = statistics.median(r[2] for r in runs)
+            floor = filtered * (graph_flops / rates["float32"] + layer_flops / rates[ran]) / 1e9
+            rows.append((arm, precision, ran, total, args.points / total,
+                         (total - net) / total, filtered, floor, floor / net,
                          (graph_flops + layer_flops) / 1e9))
-    print(f"\n{args.points // 1000}K points, seed_k {seed_k:g} ({patches[0]} patches of 1000), "
-          f"medians of {args.rounds} (lite) / {args.paper_rounds} (paper) rounds\n")
-    print("| preset | precision | runs as | seconds | points/s | pre/post | GFLOP/patch | "
-          "floor (s) | of floor |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for preset, precision, ran, total, rate, share, floor, of_floor, gflop in rows:
+    print(f"\n{args.points // 1000}K points, seed_k {seed_k:g} (patches of 1000 per call: "
+          f"every pass's), medians of {args.rounds} (lite) / {args.paper_rounds} (paper) rounds\n")
+    print("| preset | precision | runs as | seconds | points/s | pre/post | patches | "
+          "GFLOP/patch | floor (s) | of floor |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for preset, precision, ran, total, rate, share, filtered, floor, of_floor, gflop in rows:
         print(f"| {preset} | {precision} | {ran} | {total:.1f} | {rate:,.0f} | {share:.1%} | "
-              f"{gflop:.2f} | {floor:.2f} | {of_floor:.0%} |")
+              f"{filtered:.0f} | {gflop:.2f} | {floor:.2f} | {of_floor:.0%} |")
     print(f"\nargmax stitching at {args.points // 1000}K points: ours {ours * 1e3:.2f} ms, "
           f"numpy maximum.at scatter + gather {numpy_time * 1e3:.2f} ms: "
           f"{numpy_time / ours:.2f}x (median of 3 rounds: "

@@ -208,8 +208,10 @@
 #   RUN_DIR=runs/v30_dense INIT_FROM=runs/v29_self_pass/step3600_weights.safetensors \
 #     LR=5e-5 HOURS=1.0 ... (the v29 command) ... --seed 8 --resolutions 10000,50000,100000 \
 #     --export runs/v30_dense/final_weights.safetensors
-# To continue it next session, start a run from that export (INIT_FROM=runs/v30_dense/
-# final_weights.safetensors) with the same flags; keep --seed 8 so the validation clouds stay.
+# v0.27 shipped that export as the `default` (python/ipfn_fast/weights/default.safetensors;
+# its JSON holds the lineage). To train on from it, start a run from the export
+# (INIT_FROM=runs/v30_dense/final_weights.safetensors) with the same flags, e.g. with
+# --resolutions 10000,30000,50000,100000; keep --seed 8 so the validation clouds stay.
 # A resumed run takes its train config from this command line, not from the checkpoint:
 # keep LOSS_BALANCE and BALANCE_FLOOR as the run started (noise, 0.005 for runs/v3).
 set -euo pipefail

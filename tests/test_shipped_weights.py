@@ -102,9 +102,10 @@ def test_bfloat16_matches_float32_on_a_real_scan():
 
 def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     """guard=c: no point moves farther than c x the estimated noise; on a very clean input
-    (0.1 %) that keeps the shipped weights from roughening it. The default policy ("auto":
-    low-noise weights, moves projected on the normals, averaged with local quadric
-    projections and capped at auto_bound = 1.2 x at this noise) does better still."""
+    (0.1 %), which the shipped weights alone roughen, that takes part of the harm back. The
+    default policy ("auto": low-noise weights, moves projected on the normals, averaged with
+    local quadric projections and capped at auto_bound = 1.2 x at this noise) makes it
+    better than its input."""
     from ipfn_fast import pipeline
     from ipfn_fast.geometry import unit_sphere
     from ipfn_fast.noise import estimate_noise
@@ -120,8 +121,12 @@ def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     relative = level / pipeline.network_normalization(noisy).scale
     assert pipeline.auto_bound(relative) == pytest.approx(1.2)
     assert np.linalg.norm(auto - noisy, axis=1).max() <= 1.2 * level * (1 + 1e-9)
-    assert chamfer_distance(guarded, clean) < 0.5 * chamfer_distance(free, clean)
-    assert chamfer_distance(auto, clean) < 0.8 * chamfer_distance(guarded, clean)
+    # Measured with the v0.27 default (CD x 1e6): input 6.09, alone 6.74, guard=1.5 6.45,
+    # auto 5.00 (v0.1 alone roughened it more than 2x the guarded output).
+    cd_in = chamfer_distance(noisy, clean)
+    assert chamfer_distance(free, clean) > cd_in
+    assert chamfer_distance(guarded, clean) < chamfer_distance(free, clean)
+    assert chamfer_distance(auto, clean) < 0.9 * cd_in
     with pytest.raises(ValueError, match="guard"):
         ipfn_fast.denoise(noisy, guard=0)
     with pytest.raises(ValueError, match="guard must be 'auto', None or a positive number"):
@@ -132,8 +137,12 @@ def test_guard_caps_every_move_and_helps_a_clean_scan(surface):
     assert np.linalg.norm(given - noisy, axis=1).max() <= sigma * (1 + 1e-9)
     with pytest.raises(ValueError, match="noise must be None or a positive number"):
         ipfn_fast.denoise(noisy, guard=1.0, noise=-1.0)
+    # Without a guard, noise= is only for a noise-conditioned network (the shipped default
+    # is one: it is told that level instead of its reading); lownoise is not.
+    told = ipfn_fast.denoise(noisy, precision="float32", guard=None, noise=sigma)
+    assert not np.array_equal(told, free)
     with pytest.raises(ValueError, match="pass guard='auto' or guard=c"):
-        ipfn_fast.denoise(noisy, guard=None, noise=sigma)
+        ipfn_fast.denoise(noisy, "lownoise", guard=None, noise=sigma)
 
 
 def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, monkeypatch):
@@ -159,13 +168,14 @@ def test_auto_policy_picks_weights_and_projection_by_the_noise_level(surface, mo
         if proj:
             cap = pipeline.auto_bound(level) * level * radius
             assert np.linalg.norm(out - noisy, axis=1).max() <= cap * (1 + 1e-9)
-    # Above the thresholds "auto" is exactly the network's output.
+    # Above the thresholds "auto" is exactly the network's output (told the same level:
+    # the default is noise-conditioned).
     np.testing.assert_array_equal(ipfn_fast.denoise(noisy, noise=0.02 * radius, niters=1),
-                                  ipfn_fast.denoise(noisy, guard=None))
+                                  ipfn_fast.denoise(noisy, guard=None, noise=0.02 * radius))
     # With another model "auto" is no guard.
     model = ipfn_fast.load_model("default")
     np.testing.assert_array_equal(ipfn_fast.denoise(noisy, model, noise=1e-6),
-                                  ipfn_fast.denoise(noisy, model, guard=None))
+                                  ipfn_fast.denoise(noisy, model, guard=None, noise=1e-6))
 
 
 def test_auto_policy_blends_both_sides_of_the_low_noise_threshold_in_its_band(surface,
@@ -260,11 +270,13 @@ def resolve_path(name: str):
     return resolve_weights_path(name).with_suffix(".safetensors")
 
 
-def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface, monkeypatch):
-    """niters="auto" (default): a second pass of the whole policy when the first pass's
-    output still reads between AUTO_REPEAT_ABOVE and _BELOW, deciding from that residual (so it equals
-    denoise applied to denoise's output with that noise level); a lightly noisy cloud gets one pass; a user model
-    or guard=None one pass."""
+def test_auto_niters_runs_a_second_pass_while_the_output_reads_noisy(surface, monkeypatch):
+    """niters="auto" (default): a second pass when the first pass's output still reads
+    between AUTO_REPEAT_ABOVE and _BELOW, deciding from that residual. The shipped default
+    learnt its own (OWN_SECOND_PASS: the network alone on the first pass's output, told the
+    residual); with OWN_SECOND_PASS=False it is the whole policy again (so it equals denoise
+    applied to denoise's output with that noise level). A lightly noisy cloud gets one
+    pass; a user model or guard=None one pass."""
     from ipfn_fast import pipeline
     from ipfn_fast.geometry import unit_sphere
     from ipfn_fast.noise import estimate_noise
@@ -275,31 +287,47 @@ def test_auto_niters_runs_the_policy_again_while_the_output_reads_noisy(surface,
     monkeypatch.setattr(pipeline, "_policy_passes",
                         lambda work, **kw: (passes.append(kw["noise"]), real(work, **kw))[1])
     noisy = add_noise(clean, "gaussian", 0.025, seed=7)
-    out = ipfn_fast.denoise(noisy)
-    # (the first pass is given the input's estimate, which denoise reads once)
-    assert len(passes) == 2
-    assert passes[0] == pytest.approx(estimate_noise(noisy) * unit_sphere(noisy).scale, rel=1e-12)
     once = ipfn_fast.denoise(noisy, niters=1)
+    # The v0.27 default leaves 0.2 % of noise on this torus, below the band: one pass.
     residual = estimate_noise(once, num_queries=pipeline.RESIDUAL_QUERIES, structure_tests=False)
-    assert pipeline.AUTO_REPEAT_ABOVE < residual < pipeline.AUTO_REPEAT_BELOW
-    assert passes[1] == pytest.approx(residual * unit_sphere(once).scale, rel=1e-12)
-    # The second pass is denoise on the first pass's output, given that residual, without
-    # the quadric half, the kurtosis share, the coherence step and the blend band (which
-    # only a first pass decides: a second pass takes the side its residual reads on).
+    assert residual < pipeline.AUTO_REPEAT_ABOVE
+    passes.clear()
+    np.testing.assert_array_equal(ipfn_fast.denoise(noisy), once)
+    assert len(passes) == 1
+    # (the first pass is given the input's estimate, which denoise reads once)
+    assert passes[0] == pytest.approx(estimate_noise(noisy) * unit_sphere(noisy).scale, rel=1e-12)
     with monkeypatch.context() as m:
+        # An output that reads 0.8 %, inside the band (as v0.1's did here): a second pass.
+        m.setattr(pipeline, "_residual_noise",
+                  lambda points, *a, **k: 0.008 * unit_sphere(points).scale)
+        passes.clear()
+        out = ipfn_fast.denoise(noisy)
+        assert len(passes) == 2
+        assert passes[1] == pytest.approx(0.008 * unit_sphere(once).scale, rel=1e-12)
+        assert pipeline.own_second_pass() is True
+        np.testing.assert_array_equal(out, ipfn_fast.denoise(once, guard=None, noise=passes[1]))
+        # The policy's second pass is denoise on the first pass's output, given that
+        # residual, without the quadric half, the kurtosis share, the coherence step and the
+        # blend band (which only a first pass decides: a second pass takes the side its
+        # residual reads on).
+        m.setattr(pipeline, "OWN_SECOND_PASS", False)
+        passes.clear()
+        policy = ipfn_fast.denoise(noisy)
+        assert len(passes) == 2 and np.abs(policy - out).max() > 1e-6
         m.setattr(pipeline, "AUTO_BLEND_BAND", (pipeline.AUTO_LOW_NOISE_BELOW,) * 2)
         m.setattr(pipeline, "QUADRIC_BELOW", 0.0)
         m.setattr(pipeline, "STRUCTURE_KURTOSIS_BELOW", 0.0)
         m.setattr(pipeline, "COHERENCE_BELOW", 0.0)
-        np.testing.assert_array_equal(out, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
-    passes.clear()
-    light = add_noise(clean, "gaussian", 0.003, seed=8)
-    ipfn_fast.denoise(light)
-    assert len(passes) == 1
-    for kwargs in ({"guard": None}, {"model": ipfn_fast.load_model("default")}):
+        np.testing.assert_array_equal(policy, ipfn_fast.denoise(once, niters=1, noise=passes[1]))
+        m.setattr(pipeline, "OWN_SECOND_PASS", "auto")
         passes.clear()
-        ipfn_fast.denoise(noisy, **kwargs)
-        assert len(passes) == 1, kwargs
+        light = add_noise(clean, "gaussian", 0.003, seed=8)
+        ipfn_fast.denoise(light)
+        assert len(passes) == 1
+        for kwargs in ({"guard": None}, {"model": ipfn_fast.load_model("default")}):
+            passes.clear()
+            ipfn_fast.denoise(noisy, **kwargs)
+            assert len(passes) == 1, kwargs
     # The rule itself: a second pass only for residuals between the two thresholds (above,
     # the reading is structure the estimator takes for noise) and below the input's reading
     # (a residual that reads as much as the input is structure too).
@@ -358,7 +386,9 @@ def test_a_default_that_learnt_its_second_pass_runs_it_alone(surface, monkeypatc
         told = reading * unit_sphere(once).scale
         return np.asarray(ipfn_fast.denoise(once, model=str(default), guard=None, noise=told))
 
-    assert pipeline.own_second_pass() is False  # the shipped default did not learn one
+    assert pipeline.own_second_pass() is True  # the shipped default (v0.27) learnt one
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL", str(plain))
+    assert pipeline.own_second_pass() is False
     monkeypatch.setattr(pipeline, "DEFAULT_MODEL", str(learnt))
     assert pipeline.own_second_pass() is True
     monkeypatch.setattr(pipeline, "DEFAULT_MODEL", "default")

@@ -21,15 +21,15 @@ point i). A cloud of at most ``tile_points`` points is read whole and denoised a
 The network sees the same patches whatever the tiling. With weights that have a
 ``ModelConfig.patch_radius`` every patch is scaled to its own radius (and the stitching
 weights are relative to it), so a tile's own normalisation only decides float rounding.
-Weights without one (v0.1, trained on whole clouds in one unit sphere) get one scale for the
-whole cloud in every tile, :func:`ipfn_fast.geometry.network_normalization`'s: the cloud's
-unit sphere, or, for a cloud denser than any of training (every cloud large enough to be
-tiled, in practice), the scale at which its median patch (measured once, on the planning
-sample) has radius ``MIN_PATCH_RADIUS``. That scale depends on the point density, not on
-the cloud's extent nor on the tiling, and each tile is then centred on itself (float32
-rounding at the tile's extent). Tiles change which FPS seeds exist near their borders (the
-halo keeps border patches whole), which is why tiled and untiled runs agree in quality but
-not bit for bit.
+Weights without one (the shipped defaults, trained on whole clouds in one unit sphere) get
+one scale for the whole cloud in every tile,
+:func:`ipfn_fast.geometry.network_normalization`'s: the cloud's unit sphere, or, for a
+cloud denser than any of training (every cloud large enough to be tiled, in practice), the
+scale at which its median patch (measured once, on the planning sample) has radius
+``MIN_PATCH_RADIUS``. That scale depends on the point density, not on the cloud's extent
+nor on the tiling, and each tile is then centred on itself (float32 rounding at the tile's
+extent). Tiles change which FPS seeds exist near their borders (the halo keeps border
+patches whole), which is why tiled and untiled runs agree in quality but not bit for bit.
 
 Memory is bounded by one tile (its points, halo, and patch tensors) and one chunk of rows;
 the work directory needs about 33 bytes per point (times the halo overhead) plus 32 bytes per
