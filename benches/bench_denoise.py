@@ -133,7 +133,10 @@ def main() -> int:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise SystemExit(f"--defaults: expected NAME=WEIGHTS, got {item!r}")
-        ipfn_fast.load_model(path)  # a bad file fails here, naming it, before any timing
+        try:  # a bad file fails here, naming the option and the file, before any timing
+            ipfn_fast.load_model(path)
+        except (FileNotFoundError, ValueError, KeyError) as error:
+            raise SystemExit(f"--defaults: {name}={path}: {error}") from None
         defaults[f"lite, {name} as default"] = path
     threads = torch.get_num_threads()
     mesh = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
